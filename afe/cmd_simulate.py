@@ -1,0 +1,53 @@
+"""``afe simulate``: run one controller on one profile; trajectory (npz), figure, metrics."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from afe.common import add_common, config_from, print_json, refuse_overwrite, save_npz
+from afe.controllers import CONTROLLERS, get_runner
+from ocp.figures import plot_trajectories
+from ocp.metrics import trajectory_metrics
+from ocp.scenarios import parse_profile
+from ocp.steady_state import operating_point
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="simulate a controller on a profile",
+                       description="Simulate a controller on a grid profile from the full-load steady state.")
+    p.add_argument("--controller", default="base", choices=list(CONTROLLERS))
+    p.add_argument("--profile", default="test",
+                   help="test | balanced | train:N | heldout:N | phase_c|two_phase|symmetric:START:END:DEPTH "
+                        "| load:START:END:FRACTION (default: test)")
+    p.add_argument("--steps", type=int, help="horizon for profiles given by events (default scenarios.horizon)")
+    p.add_argument("--checkpoint", metavar="FILE", help="rPB checkpoint (default: the shipped one)")
+    add_common(p, out_default="results/simulate")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from(args)
+    profile = parse_profile(args.profile, cfg, args.steps)
+    stem = f"{profile.name}_{args.controller}"
+    out = Path(args.out)
+    paths = [out / f"{stem}.npz", out / f"{stem}.png"]
+    refuse_overwrite(paths, args.force)
+    options = {"checkpoint": args.checkpoint} if args.checkpoint else {}
+    traj = get_runner(args.controller)(cfg, profile, operating_point(cfg), **options)
+    metrics = trajectory_metrics(traj, cfg)
+    if "step_time" in traj:
+        st = traj["step_time"]
+        metrics.update(step_time_median=float(np.median(st)), step_time_p95=float(np.percentile(st, 95)),
+                       step_time_max=float(st.max()), step_time_ratio=float(np.median(st) / cfg.drive.h))
+    save_npz(paths[0], **traj)
+    plot_trajectories({args.controller: traj}, cfg, paths[1], title=f"{args.controller} on {profile.name}")
+    if args.json:
+        print_json(metrics)
+    else:
+        for k, v in metrics.items():
+            print(f"{k:>22s}  {v:.6g}")
+        print(f"wrote {paths[0]} and {paths[1]}")
+    return 0

@@ -1,0 +1,127 @@
+"""The closed loop (plant + PI cascade) on each backend, and fast CasADi simulation.
+
+State order (spec): ``eta = [w, v_dc, i_a, i_b, xi_w, i_dc, xi_d, xi_q, e_f, i_f]``;
+disturbance ``d = [tau_l, v_g_alpha, v_g_beta]``; rPB offset ``u = [u_a, u_b]``.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .backends import CASADI, Ops
+from .params import Config
+from .pi_cascade import norm2, pi_cascade
+from .plant import plant_step
+
+__all__ = ["STATES", "SIGNALS", "step", "closed_loop_function", "signals_function",
+           "simulate", "torch_step", "torch_signals"]
+
+STATES = ("w", "v_dc", "i_a", "i_b", "xi_w", "i_dc", "xi_d", "xi_q", "e_f", "i_f")
+SIGNALS = ("tau_m", "m_a", "m_b", "mb_a", "mb_b", "m_norm_raw", "i_ref_a", "i_ref_b", "p_ref",
+           "v_norm", "i_norm", "p_max")
+
+
+def step(eta: list[Any], u: list[Any], d: list[Any], cfg: Config, ops: Ops) -> tuple[list[Any], list[Any]]:
+    """One closed-loop step: ``eta_{t+1}`` and the signals of :data:`SIGNALS` at t."""
+    p, c = cfg.drive, cfg.controller
+    out = pi_cascade(eta, u, d, p, c, ops)
+    w, v_dc, i_a, i_b = plant_step(eta[0], eta[1], eta[2], eta[3], out.tau_m, out.m_a, out.m_b,
+                                   d[0], d[1], d[2], p)
+    eta_next = [w, v_dc, i_a, i_b, out.xi_w, out.i_dc, out.xi_d, out.xi_q, out.e_f, out.i_f]
+    signals = [out.tau_m, out.m_a, out.m_b, out.mb_a, out.mb_b, out.m_norm_raw, out.i_ref_a,
+               out.i_ref_b, out.p_ref, out.v_norm, norm2(ops, eta[2], eta[3]), out.p_max]
+    return eta_next, signals
+
+
+def _symbolic(cfg: Config) -> tuple[ca.SX, ca.SX, ca.SX, list[Any], list[Any]]:
+    eta = ca.SX.sym("eta", 10)
+    u = ca.SX.sym("u", 2)
+    d = ca.SX.sym("d", 3)
+    nxt, sig = step([eta[i] for i in range(10)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
+    return eta, u, d, nxt, sig
+
+
+@lru_cache(maxsize=16)
+def closed_loop_function(cfg: Config) -> ca.Function:
+    """CasADi SX ``closed_loop(eta[10], u[2], d[3]) -> eta_next[10]``."""
+    eta, u, d, nxt, _ = _symbolic(cfg)
+    return ca.Function("closed_loop", [eta, u, d], [ca.vertcat(*nxt)], ["eta", "u", "d"], ["eta_next"])
+
+
+@lru_cache(maxsize=16)
+def signals_function(cfg: Config) -> ca.Function:
+    """CasADi SX ``signals(eta, u, d) -> s[len(SIGNALS)]`` at step t."""
+    eta, u, d, _, sig = _symbolic(cfg)
+    return ca.Function("signals", [eta, u, d], [ca.vertcat(*sig)], ["eta", "u", "d"], ["s"])
+
+
+@lru_cache(maxsize=32)
+def _rollout(cfg: Config, n: int) -> ca.Function:
+    return closed_loop_function(cfg).mapaccum("rollout", n)
+
+
+@lru_cache(maxsize=32)
+def _signals_map(cfg: Config, n: int) -> ca.Function:
+    return signals_function(cfg).map(n)
+
+
+def simulate(cfg: Config, eta0: np.ndarray, d: np.ndarray, u: np.ndarray | None = None,
+             with_signals: bool = True) -> dict[str, np.ndarray]:
+    """Simulate the closed loop on the CasADi path (``mapaccum``).
+
+    Parameters
+    ----------
+    eta0 : (10,) initial state
+    d : (T, 3) disturbance ``[tau_l, v_a, v_b]`` per step
+    u : (T, 2) rPB offset per step, zero when None
+
+    Returns
+    -------
+    dict with ``eta`` (T+1, 10), ``d`` (T, 3), ``u`` (T, 2) and, when asked,
+    ``signals`` (T, len(SIGNALS)) evaluated at steps 0..T-1.
+    """
+    d = np.asarray(d, dtype=float)
+    if d.ndim != 2 or d.shape[1] != 3:
+        raise ValueError(f"d must have shape (T, 3), got {d.shape}")
+    n = d.shape[0]
+    u = np.zeros((n, 2)) if u is None else np.asarray(u, dtype=float)
+    if u.shape != (n, 2):
+        raise ValueError(f"u must have shape ({n}, 2), got {u.shape}")
+    eta0 = np.asarray(eta0, dtype=float).reshape(10)
+    traj = np.asarray(_rollout(cfg, n)(eta0, u.T, d.T)).T
+    eta = np.vstack([eta0, traj])
+    out = {"eta": eta, "d": d, "u": u}
+    if with_signals:
+        out["signals"] = np.asarray(_signals_map(cfg, n)(eta[:-1].T, u.T, d.T)).T
+    return out
+
+
+def _torch_eval(eta: Any, u: Any, d: Any, cfg: Config) -> tuple[list[Any], list[Any]]:
+    from .backends import TORCH
+
+    if TORCH is None:
+        raise ImportError("torch is not installed")
+    return step(list(eta.unbind(-1)), list(u.unbind(-1)), list(d.unbind(-1)), cfg, TORCH)
+
+
+def torch_step(eta: Any, u: Any, d: Any, cfg: Config) -> Any:
+    """Batched torch closed loop: ``eta (batch, 10)``, ``u (batch, 2)``, ``d (batch, 3)`` -> ``(batch, 10)``.
+
+    Same equations as :func:`closed_loop_function`; float32 or float64, autograd-safe.
+    """
+    import torch
+
+    nxt, _ = _torch_eval(eta, u, d, cfg)
+    return torch.stack(nxt, dim=-1)
+
+
+def torch_signals(eta: Any, u: Any, d: Any, cfg: Config) -> tuple[Any, Any]:
+    """Like :func:`torch_step`, also returning the signals ``(batch, len(SIGNALS))``."""
+    import torch
+
+    nxt, sig = _torch_eval(eta, u, d, cfg)
+    return torch.stack(nxt, dim=-1), torch.stack(sig, dim=-1)

@@ -1,0 +1,51 @@
+"""Figures of a trajectory: v_dc with its band, |i_g| with i_max, |m_g|, speed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from .closed_loop import SIGNALS  # noqa: E402
+from .params import Config  # noqa: E402
+
+__all__ = ["plot_trajectories"]
+
+
+def plot_trajectories(trajs: dict[str, dict[str, np.ndarray]], cfg: Config, path: str | Path,
+                      title: str = "") -> Path:
+    """Four stacked panels for one or more labelled trajectories; writes a PNG."""
+    p = cfg.drive
+    fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
+    k_m = SIGNALS.index("m_a")
+    for label, tr in trajs.items():
+        eta = tr["eta"]
+        t = np.arange(eta.shape[0]) * p.h
+        ax[0].plot(t, eta[:, 1], lw=1, label=label)
+        ax[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.8, label=label)
+        if "signals" in tr:
+            s = tr["signals"]
+            ax[2].plot(t[:-1], np.hypot(s[:, k_m], s[:, k_m + 1]), lw=0.8, label=label)
+        ax[3].plot(t, eta[:, 0], lw=1, label=label)
+    ax[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12, label="band")
+    ax[0].axhline(4800.0, color="r", ls=":", lw=0.8, label="4800 V")
+    ax[1].axhline(p.i_max, color="r", ls="--", lw=0.8, label="i_max")
+    ax[2].axhline(p.m_max, color="r", ls="--", lw=0.8, label="limit")
+    for a, lab in zip(ax, ["v_dc [V]", "|i_g| [A]", "|m_g|", "w [rad/s]"]):
+        a.set_ylabel(lab)
+        a.grid(alpha=0.3)
+    ax[0].legend(loc="lower right", fontsize=8)
+    ax[1].legend(loc="lower right", fontsize=8)
+    ax[-1].set_xlabel("t [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

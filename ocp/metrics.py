@@ -1,0 +1,54 @@
+"""Metrics of a simulated trajectory (the figures of ``afe simulate --json``)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .backends import NUMPY
+from .closed_loop import SIGNALS
+from .loss import stage_terms
+from .params import Config
+
+__all__ = ["longest_run", "trajectory_metrics"]
+
+
+def longest_run(mask: np.ndarray) -> int:
+    """Length of the longest run of True in a 1-D bool array."""
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        return 0
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return int((ends - starts).max())
+
+
+def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config, v_low: float = 4800.0) -> dict[str, float]:
+    """Constraint, speed and cost figures of a trajectory from :func:`ocp.closed_loop.simulate`.
+
+    Times are in seconds; ``time_*`` count the states at steps 1..T.
+    """
+    p = cfg.drive
+    eta = traj["eta"][1:]
+    v_dc, w = eta[:, 1], eta[:, 0]
+    i_norm = np.hypot(eta[:, 2], eta[:, 3])
+    outside = (v_dc < p.v_min) | (v_dc > p.v_max)
+    nom, bv, bi = stage_terms(v_dc, i_norm, cfg, NUMPY)
+    w0 = traj["eta"][0, 0]
+    out = {
+        "v_dc_min": float(v_dc.min()),
+        "v_dc_max": float(v_dc.max()),
+        "time_outside_band": float(outside.sum() * p.h),
+        "longest_violation": float(longest_run(outside) * p.h),
+        "time_below_v_low": float((v_dc < v_low).sum() * p.h),
+        "i_g_max": float(i_norm.max()),
+        "time_above_i_max": float((i_norm > p.i_max).sum() * p.h),
+        "speed_drop_pct": float(100.0 * (w0 - w.min()) / w0),
+        "loss_nom": float(nom.mean()),
+        "loss_v": float(bv.mean()),
+        "loss_i": float(bi.mean()),
+    }
+    out["cost"] = out["loss_nom"] + out["loss_v"] + out["loss_i"]
+    if "signals" in traj:
+        k = SIGNALS.index("m_norm_raw")
+        out["time_m_saturated"] = float((traj["signals"][:, k] > p.m_max).sum() * p.h)
+    return out

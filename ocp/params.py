@@ -1,0 +1,391 @@
+"""Parameters of the benchmark: frozen dataclasses, the ``paper`` preset, TOML I/O.
+
+Every number of ``../shared/spec/drive-benchmark.md`` is a default here and
+nowhere else. Each field carries a constraint in its metadata; violating it
+raises :class:`ConfigError` naming the field, the value and what is allowed.
+
+Units are SI throughout (s, F, S, H, Ohm, kg m^2, N m, V, A, rad/s).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError",
+    "DriveParams",
+    "ControllerParams",
+    "TuningTargets",
+    "LossParams",
+    "ScenarioParams",
+    "RenParams",
+    "TrainParams",
+    "OcpParams",
+    "MpcParams",
+    "Config",
+    "load_config",
+    "save_config",
+    "config_hash",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value or key is not allowed."""
+
+
+def _f(default: Any, rule: str, doc: str = "") -> Any:
+    """A dataclass field with a validation ``rule``.
+
+    Rules: ``pos`` (> 0), ``neg`` (< 0), ``nonneg`` (>= 0), ``unit`` (in [0, 1]),
+    ``posint`` (integer >= 1), ``nonnegint`` (integer >= 0), ``any`` (finite).
+    """
+    return field(default=default, metadata={"rule": rule, "doc": doc})
+
+
+_RULES = {
+    "pos": (lambda v: v > 0, "> 0"),
+    "neg": (lambda v: v < 0, "< 0 (the gain rules of the spec give negative gains here)"),
+    "posgain": (lambda v: v > 0, "> 0 (the gain rules of the spec give positive gains here)"),
+    "nonneg": (lambda v: v >= 0, ">= 0"),
+    "unit": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "any": (lambda v: True, "a finite number"),
+}
+
+
+def _validate(obj: Any, section: str) -> None:
+    for f in fields(obj):
+        rule = f.metadata.get("rule", "any")
+        value = getattr(obj, f.name)
+        name = f"{section}.{f.name}"
+        if rule in ("posint", "nonnegint"):
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ConfigError(f"{name} = {value!r} is invalid: must be an integer")
+            low = 1 if rule == "posint" else 0
+            if value < low:
+                raise ConfigError(f"{name} = {value!r} is invalid: must be an integer >= {low}")
+            continue
+        if rule == "str":
+            if not isinstance(value, str):
+                raise ConfigError(f"{name} = {value!r} is invalid: must be a string")
+            continue
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{name} = {value!r} is invalid: must be a number")
+        if not math.isfinite(value):
+            raise ConfigError(f"{name} = {value!r} is invalid: must be finite (not NaN or infinity)")
+        check, allowed = _RULES[rule]
+        if not check(value):
+            raise ConfigError(f"{name} = {value!r} is invalid: must be {allowed}")
+
+
+class _Section:
+    """Validation on construction, shared by all parameter sections."""
+
+    _section = ""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.metadata.get("rule", "any") not in ("posint", "nonnegint", "str") and isinstance(value, int) \
+                    and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
+        _validate(self, self._section)
+        self._check()
+
+    def _check(self) -> None:
+        """Cross-field checks of a section."""
+
+
+@dataclass(frozen=True)
+class DriveParams(_Section):
+    """The drive of paper eq. (1) and its references and constraints."""
+
+    _section = "drive"
+    h: float = _f(2.5e-4, "pos", "step, s")
+    C: float = _f(4.0e-3, "pos", "DC-link capacitance, F")
+    G: float = _f(1.0e-4, "nonneg", "DC-link parallel conductance, S")
+    L: float = _f(9.6544e-4, "pos", "grid inductance per axis, H")
+    R: float = _f(1.9211e-2, "nonneg", "grid resistance per axis, Ohm")
+    M: float = _f(23364.0, "pos", "shaft inertia, kg m^2")
+    D: float = _f(1.0e-4, "nonneg", "viscous damping, N m s")
+    tau_max: float = _f(46691.0, "pos", "rated torque, N m")
+    load_fraction: float = _f(0.95, "nonneg", "load torque as a fraction of tau_max")
+    V_g: float = _f(3150.0, "pos", "nominal grid-voltage norm, V")
+    f_grid: float = _f(50.0, "pos", "grid frequency, Hz")
+    i_max: float = _f(2222.2, "pos", "grid-current norm limit, A")
+    v_ref: float = _f(5000.0, "pos", "DC-link reference, V")
+    w_ref: float = _f(125.66, "pos", "speed reference, rad/s")
+    Q_ref: float = _f(0.0, "any", "reactive-power reference, var")
+    band: float = _f(0.025, "unit", "half-width of the v_dc band, per unit of v_ref")
+    m_max: float = _f(1.0 / math.sqrt(2.0), "pos", "modulation-vector norm limit")
+
+    @property
+    def tau_l(self) -> float:
+        """Nominal load torque, N m."""
+        return self.load_fraction * self.tau_max
+
+    @property
+    def v_min(self) -> float:
+        return (1.0 - self.band) * self.v_ref
+
+    @property
+    def v_max(self) -> float:
+        return (1.0 + self.band) * self.v_ref
+
+    @property
+    def steps_per_period(self) -> int:
+        """Steps in one grid period (80 in the preset)."""
+        return int(round(1.0 / (self.f_grid * self.h)))
+
+
+@dataclass(frozen=True)
+class ControllerParams(_Section):
+    """Gains and limits of the PI cascade (spec, 'Base controller')."""
+
+    _section = "controller"
+    K_Pw: float = _f(3.4779e4, "posgain", "speed P gain, N m s/rad")
+    K_Iw: float = _f(1.0318e4, "posgain", "speed I gain, N m/rad")
+    K_Pv: float = _f(-0.22578, "neg", "DC-link P gain, A/V")
+    K_Iv: float = _f(-1.21706, "neg", "DC-link I gain, A/(V s)")
+    K_Pi: float = _f(-1.45644, "neg", "current P gain, V/A")
+    K_Ii: float = _f(-594.82, "neg", "current I gain, V/(A s)")
+    xi_i_max: float = _f(11.89, "pos", "current integrator clamp per axis, A s")
+    w_e: float = _f(2 * math.pi * 45.0, "pos", "DC error filter, rad/s")
+    w_f: float = _f(2 * math.pi * 450.0, "pos", "feed-forward filter, rad/s")
+    p_max_factor: float = _f(6.6 / 7.0, "pos", "P_max = factor |v_g| i_max")
+    torque_limit_factor: float = _f(1.05, "pos", "torque limit, per unit of tau_max")
+    i_dc_cap_factor: float = _f(1.2 * 3150.0 / 5000.0, "pos", "i_dc cap per unit of i_max")
+    R_a: float = _f(0.0, "nonneg", "active-damping resistance, Ohm")
+    w_eps: float = _f(1e-3, "pos", "floor of |w| in P_max/|w|, rad/s (avoids 0/0 at standstill)")
+
+
+@dataclass(frozen=True)
+class TuningTargets(_Section):
+    """Design targets of the gain rules of the spec (paper preset)."""
+
+    _section = "tuning"
+    current_bw: float = _f(2 * math.pi * 130.0, "pos", "current-loop bandwidth w_d, rad/s")
+    current_zeta: float = _f(1.0, "pos", "current-loop damping")
+    current_l: float = _f(8.9154e-4, "pos", "design inductance l, H")
+    dc_bw: float = _f(17.4432, "pos", "DC-link bandwidth, rad/s")
+    dc_zeta: float = _f(1.618, "pos", "DC-link damping")
+    speed_bw: float = _f(0.9968, "pos", "speed bandwidth, rad/s")
+    speed_zeta: float = _f(1.4, "pos", "speed damping")
+
+
+@dataclass(frozen=True)
+class LossParams(_Section):
+    """Weights of the training / OCP loss (spec, 'Loss'), per unit."""
+
+    _section = "loss"
+    alpha_nom: float = _f(1.0, "nonneg", "weight of (v_dc - v_ref)^2, per unit")
+    alpha_v: float = _f(1.0e4, "nonneg", "weight of the v_dc barrier")
+    alpha_i: float = _f(1.0e3, "nonneg", "weight of the |i_g| barrier")
+
+
+@dataclass(frozen=True)
+class ScenarioParams(_Section):
+    """The paper's fault sets and test profile (spec, 'Scenarios of the paper')."""
+
+    _section = "scenarios"
+    n_train: int = _f(300, "posint", "faults in the training set")
+    n_heldout: int = _f(100, "posint", "faults in the held-out set")
+    train_seed: int = _f(0, "nonnegint", "seed of the training set")
+    heldout_seed: int = _f(1, "nonnegint", "seed of the held-out set")
+    fault_start: int = _f(300, "nonnegint", "fault onset, step")
+    fault_length: int = _f(1200, "posint", "fault duration before jitter, steps")
+    fault_jitter: int = _f(80, "posint", "end jitter is uniform in 0..jitter-1 steps")
+    horizon: int = _f(2000, "posint", "steps per training/held-out sample")
+    test_steps: int = _f(10000, "posint", "steps of the test profile")
+    test_fault1_start: int = _f(300, "nonnegint", "")
+    test_fault1_end: int = _f(2240, "nonnegint", "")
+    test_fault1_depth: float = _f(1.0, "unit", "")
+    test_fault2_start: int = _f(8060, "nonnegint", "")
+    test_fault2_end: int = _f(9660, "nonnegint", "")
+    test_fault2_depth: float = _f(0.6, "unit", "")
+    sigma_eps: float = _f(1.0, "pos", "rPB window threshold on | |v_g| - V_g |, V")
+
+    def _check(self) -> None:
+        if self.fault_start + self.fault_length + self.fault_jitter - 1 > self.horizon:
+            raise ConfigError(
+                f"scenarios.horizon = {self.horizon} is invalid: the longest training fault ends at step "
+                f"{self.fault_start + self.fault_length + self.fault_jitter - 1}, outside the horizon")
+        for k in (1, 2):
+            start = getattr(self, f"test_fault{k}_start")
+            end = getattr(self, f"test_fault{k}_end")
+            if end <= start:
+                raise ConfigError(f"scenarios.test_fault{k}_end = {end} is invalid: the fault ends before it "
+                                  f"starts (test_fault{k}_start = {start})")
+            if end > self.test_steps:
+                raise ConfigError(f"scenarios.test_fault{k}_end = {end} is invalid: outside the horizon "
+                                  f"(test_steps = {self.test_steps})")
+
+
+@dataclass(frozen=True)
+class RenParams(_Section):
+    """rPB controller dimensions (paper Section 4)."""
+
+    _section = "rpb"
+    n_states: int = _f(22, "posint", "REN internal states")
+    n_neurons: int = _f(22, "posint", "REN neurons")
+    mlp_hidden: int = _f(10, "posint", "MLP hidden width (two hidden layers)")
+    eps: float = _f(1e-3, "pos", "H = X'X + eps I")
+    init_std: float = _f(0.1, "pos", "std of the initial free parameters")
+    hold_max: int = _f(80, "posint", "max steps sigma is held after the fault clears")
+
+
+@dataclass(frozen=True)
+class TrainParams(_Section):
+    """BPTT training of rPB."""
+
+    _section = "train"
+    epochs: int = _f(200, "posint", "")
+    lr: float = _f(1e-3, "pos", "Adam learning rate")
+    batch: int = _f(300, "posint", "samples per gradient step")
+    seed: int = _f(0, "nonnegint", "")
+    checkpoint_every: int = _f(10, "posint", "epochs between checkpoints")
+    n_val: int = _f(20, "posint", "held-out samples used for validation")
+    threads: int = _f(1, "posint", "torch intra-op threads")
+
+
+@dataclass(frozen=True)
+class OcpParams(_Section):
+    """Offline OCP bounds with Ipopt."""
+
+    _section = "ocp"
+    max_iter: int = _f(300, "posint", "")
+    tol: float = _f(1e-6, "pos", "Ipopt tolerance")
+    smoothing: float = _f(1e-4, "pos", "smoothing of the saturation, per unit")
+    u_max: float = _f(1.0, "pos", "bound on |u| components")
+
+
+@dataclass(frozen=True)
+class MpcParams(_Section):
+    """Receding-horizon NMPC."""
+
+    _section = "mpc"
+    horizon: int = _f(20, "posint", "prediction steps")
+    max_iter: int = _f(20, "posint", "Ipopt iterations per step")
+
+
+_SECTIONS: dict[str, type] = {
+    "drive": DriveParams,
+    "controller": ControllerParams,
+    "tuning": TuningTargets,
+    "loss": LossParams,
+    "scenarios": ScenarioParams,
+    "rpb": RenParams,
+    "train": TrainParams,
+    "ocp": OcpParams,
+    "mpc": MpcParams,
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """The whole configuration; ``Config()`` is the ``paper`` preset."""
+
+    drive: DriveParams = field(default_factory=DriveParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    tuning: TuningTargets = field(default_factory=TuningTargets)
+    loss: LossParams = field(default_factory=LossParams)
+    scenarios: ScenarioParams = field(default_factory=ScenarioParams)
+    rpb: RenParams = field(default_factory=RenParams)
+    train: TrainParams = field(default_factory=TrainParams)
+    ocp: OcpParams = field(default_factory=OcpParams)
+    mpc: MpcParams = field(default_factory=MpcParams)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        return {name: dataclasses.asdict(getattr(self, name)) for name in _SECTIONS}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Build from nested mappings; unknown sections or keys raise with the closest name."""
+        sections = {}
+        for name, table in data.items():
+            if name not in _SECTIONS:
+                raise ConfigError(_unknown(name, "section", list(_SECTIONS)))
+            if not isinstance(table, dict):
+                raise ConfigError(f"[{name}] must be a table of keys, got {table!r}")
+            valid = [f.name for f in fields(_SECTIONS[name])]
+            for key in table:
+                if key not in valid:
+                    raise ConfigError(_unknown(f"{name}.{key}", "key", [f"{name}.{v}" for v in valid]))
+            sections[name] = _SECTIONS[name](**table)
+        return cls(**sections)
+
+    def replace(self, **sections: Any) -> "Config":
+        """A copy with some sections replaced, e.g. ``cfg.replace(drive=...)``."""
+        return dataclasses.replace(self, **sections)
+
+
+def _unknown(name: str, kind: str, valid: list[str]) -> str:
+    close = difflib.get_close_matches(name, valid, n=1, cutoff=0.5)
+    hint = f"; did you mean {close[0]!r}?" if close else f"; valid: {', '.join(valid)}"
+    return f"unknown {kind} {name!r}{hint}"
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read a TOML file over the ``paper`` preset (missing keys keep their default).
+
+    ``None`` returns the preset. Errors name the file.
+    """
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+    try:
+        return Config.from_dict(data)
+    except (ConfigError, TypeError) as exc:
+        raise ConfigError(f"{path}: {exc}") from None
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    return json.dumps(v)
+
+
+def dumps_config(cfg: Config, sections: list[str] | None = None) -> str:
+    """TOML text of ``cfg`` (all sections, or those named)."""
+    lines = []
+    for name, table in cfg.to_dict().items():
+        if sections is not None and name not in sections:
+            continue
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def save_config(cfg: Config, path: str | Path, sections: list[str] | None = None,
+                overwrite: bool = False) -> Path:
+    """Write ``cfg`` as TOML; refuses to overwrite an existing file unless asked."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(dumps_config(cfg, sections))
+    tmp.replace(path)
+    return path
+
+
+def config_hash(cfg: Config, sections: tuple[str, ...] = ("drive", "controller", "loss")) -> str:
+    """A short stable hash of some sections (the model a result depends on)."""
+    data = {k: v for k, v in cfg.to_dict().items() if k in sections}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

@@ -1,0 +1,184 @@
+"""Grid-voltage and load profiles: the paper's faults and further kinds.
+
+A profile is a list of events over a horizon; :func:`disturbance` turns it
+into the per-step disturbance ``d = [tau_l, v_a, v_b]`` of shape (T, 3).
+Grid voltages are built phase by phase (amplitude ``sqrt(2/3) V_g``, the angles
+of paper Section 4) and mapped with the power-invariant Clarke transform. A
+fault is active on the half-open step range ``[start, end)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .params import Config, ConfigError, DriveParams
+
+__all__ = ["Fault", "LoadStep", "Profile", "clarke", "grid_voltage", "disturbance", "test_profile",
+           "fault_set", "balanced", "phase_drop", "FAULT_KINDS"]
+
+#: phases scaled by (1 - depth) for each fault kind
+FAULT_KINDS = {"phase_c": (2,), "two_phase": (1, 2), "symmetric": (0, 1, 2)}
+
+
+def clarke(abc: np.ndarray) -> np.ndarray:
+    """Power-invariant Clarke transform, ``(..., 3) -> (..., 2)``."""
+    abc = np.asarray(abc, dtype=float)
+    k = math.sqrt(2.0 / 3.0)
+    a, b, c = abc[..., 0], abc[..., 1], abc[..., 2]
+    return np.stack([k * (a - 0.5 * b - 0.5 * c), k * (math.sqrt(3.0) / 2.0) * (b - c)], axis=-1)
+
+
+@dataclass(frozen=True)
+class Fault:
+    """Phases of ``kind`` scaled by ``1 - depth`` on steps ``[start, end)``."""
+
+    start: int
+    end: int
+    depth: float
+    kind: str = "phase_c"
+
+
+@dataclass(frozen=True)
+class LoadStep:
+    """Load torque set to ``fraction * tau_max`` on steps ``[start, end)``."""
+
+    start: int
+    end: int
+    fraction: float
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A scenario: horizon, faults and load steps."""
+
+    steps: int
+    faults: tuple[Fault, ...] = ()
+    loads: tuple[LoadStep, ...] = ()
+    name: str = "profile"
+    extra: dict = field(default_factory=dict, compare=False, hash=False)
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ConfigError(f"profile {self.name!r}: steps = {self.steps} is invalid: must be >= 1")
+        for ev in (*self.faults, *self.loads):
+            if ev.end <= ev.start:
+                raise ConfigError(f"profile {self.name!r}: a fault ends (step {ev.end}) before it starts "
+                                  f"(step {ev.start})")
+            if ev.start < 0 or ev.end > self.steps:
+                raise ConfigError(f"profile {self.name!r}: event [{ev.start}, {ev.end}) is outside the "
+                                  f"horizon [0, {self.steps})")
+        for f in self.faults:
+            if not (0.0 <= f.depth <= 1.0) or not math.isfinite(f.depth):
+                raise ConfigError(f"profile {self.name!r}: depth Delta = {f.depth} is invalid: must be in [0, 1]")
+            if f.kind not in FAULT_KINDS:
+                raise ConfigError(f"profile {self.name!r}: unknown fault kind {f.kind!r}; "
+                                  f"valid: {', '.join(FAULT_KINDS)}")
+
+    def fault_mask(self) -> np.ndarray:
+        """(T,) bool, True where any fault is active."""
+        mask = np.zeros(self.steps, dtype=bool)
+        for f in self.faults:
+            mask[f.start:f.end] = True
+        return mask
+
+
+def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False) -> np.ndarray:
+    """(T, 2) grid voltage alpha-beta, V; ``nominal=True`` ignores the faults."""
+    t = np.arange(profile.steps) * p.h
+    theta = 2 * math.pi * p.f_grid * t
+    amp = math.sqrt(2.0 / 3.0) * p.V_g
+    scale = np.ones((profile.steps, 3))
+    if not nominal:
+        for f in profile.faults:
+            for ph in FAULT_KINDS[f.kind]:
+                scale[f.start:f.end, ph] *= 1.0 - f.depth
+    abc = amp * np.stack([np.cos(theta), np.cos(theta - 2 * math.pi / 3), np.cos(theta + 2 * math.pi / 3)], -1)
+    return clarke(abc * scale)
+
+
+def load_torque(profile: Profile, p: DriveParams) -> np.ndarray:
+    """(T,) load torque, N m."""
+    tau = np.full(profile.steps, p.tau_l)
+    for ls in profile.loads:
+        tau[ls.start:ls.end] = ls.fraction * p.tau_max
+    return tau
+
+
+def disturbance(profile: Profile, p: DriveParams, nominal: bool = False) -> np.ndarray:
+    """(T, 3) ``[tau_l, v_a, v_b]``."""
+    return np.column_stack([load_torque(profile, p), grid_voltage(profile, p, nominal)])
+
+
+def balanced(steps: int) -> Profile:
+    return Profile(steps, name="balanced")
+
+
+def phase_drop(steps: int, start: int, end: int, depth: float, kind: str = "phase_c") -> Profile:
+    return Profile(steps, (Fault(start, end, depth, kind),), name=f"{kind}_{depth:.2f}_{start}_{end}")
+
+
+def test_profile(cfg: Config) -> Profile:
+    """The paper's test profile: Delta = 1 then Delta = 0.6 (10 000 steps)."""
+    s = cfg.scenarios
+    return Profile(s.test_steps, (Fault(s.test_fault1_start, s.test_fault1_end, s.test_fault1_depth),
+                                  Fault(s.test_fault2_start, s.test_fault2_end, s.test_fault2_depth)),
+                   name="test")
+
+
+def fault_set(cfg: Config, which: str, kind: str = "phase_c") -> list[Profile]:
+    """The paper's seeded fault sets: ``train`` (300) or ``heldout`` (100).
+
+    Each fault starts at ``fault_start`` and lasts ``fault_length`` plus a
+    jitter uniform in ``0..fault_jitter-1`` steps; ``Delta ~ U(0, 1)``.
+    """
+    s = cfg.scenarios
+    if which == "train":
+        n, seed = s.n_train, s.train_seed
+    elif which == "heldout":
+        n, seed = s.n_heldout, s.heldout_seed
+    else:
+        raise ValueError(f"unknown fault set {which!r}; valid: train, heldout")
+    if which == "heldout" and s.heldout_seed == s.train_seed:
+        raise ConfigError("scenarios.heldout_seed must differ from scenarios.train_seed")
+    rng = np.random.default_rng(seed)
+    jitter = rng.integers(0, s.fault_jitter, size=n)
+    depth = rng.uniform(0.0, 1.0, size=n)
+    return [Profile(s.horizon, (Fault(s.fault_start, s.fault_start + s.fault_length + int(j), float(dl), kind),),
+                    name=f"{which}_{i:03d}") for i, (j, dl) in enumerate(zip(jitter, depth))]
+
+
+def parse_profile(spec: str, cfg: Config, steps: int | None = None) -> Profile:
+    """A profile from its command-line name.
+
+    ``test``; ``balanced``; ``train:N`` / ``heldout:N`` (sample N of a set);
+    ``KIND:START:END:DEPTH`` with KIND one of ``phase_c``, ``two_phase``,
+    ``symmetric``; ``load:START:END:FRACTION`` (a load-torque step). ``steps``
+    sets the horizon where the spec has none (default: ``scenarios.horizon``).
+    """
+    parts = spec.split(":")
+    horizon = steps if steps is not None else cfg.scenarios.horizon
+    try:
+        if spec == "test":
+            return test_profile(cfg)
+        if spec == "balanced":
+            return balanced(horizon)
+        if parts[0] in ("train", "heldout") and len(parts) == 2:
+            profiles = fault_set(cfg, parts[0])
+            idx = int(parts[1])
+            if not 0 <= idx < len(profiles):
+                raise ConfigError(f"profile {spec!r}: index {idx} outside 0..{len(profiles) - 1}")
+            return profiles[idx]
+        if parts[0] in FAULT_KINDS and len(parts) == 4:
+            return phase_drop(horizon, int(parts[1]), int(parts[2]), float(parts[3]), parts[0])
+        if parts[0] == "load" and len(parts) == 4:
+            return Profile(horizon, loads=(LoadStep(int(parts[1]), int(parts[2]), float(parts[3])),),
+                           name=spec.replace(":", "_"))
+    except ValueError as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"profile {spec!r}: {exc}") from None
+    raise ConfigError(f"unknown profile {spec!r}; valid: test, balanced, train:N, heldout:N, "
+                      f"{'|'.join(FAULT_KINDS)}:START:END:DEPTH, load:START:END:FRACTION")
