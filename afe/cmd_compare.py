@@ -1,0 +1,131 @@
+"""``afe compare``: every controller on the same scenarios; writes the report (``reports/``)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from afe.common import add_common, config_from, print_json
+from compare.report import REPORT_FILES, write_report
+from compare.scenarios import FAMILIES, family, select
+from compare.suite import COSTLY, OCP, TRAJ_SCENARIOS, RunFolder, Task, available_controllers, run_key, run_suite
+from ocp.params import Config
+from ocp.scenarios import test_profile
+
+#: the costly controllers' scenarios on the shipped defaults, chosen to fit the 10-minute budget
+DEFAULT_COSTLY = "test_first,heldout:0-2"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("compare", help="every controller on the same faults; writes the report",
+                       description="Run controllers x scenarios, resumably, and write report.md, metrics.csv, "
+                                   "metrics.json and figures. Finished runs are kept under OUT/runs/KEY/ and "
+                                   "reused; an existing report is replaced only with --force (otherwise the "
+                                   "new one goes into the run folder).")
+    p.add_argument("--controllers", help="comma-separated, from base, rpb, mpc, mpc-oracle, ocp "
+                                         "(default: every one that is available)")
+    p.add_argument("--scenarios", default=",".join(FAMILIES),
+                   help="scenarios of the cheap controllers: FAMILY or FAMILY:I-J, comma-separated; families: "
+                        f"{', '.join(FAMILIES)} (default: all)")
+    p.add_argument("--costly-scenarios", default=DEFAULT_COSTLY,
+                   help=f"scenarios of {', '.join(COSTLY)} (default: {DEFAULT_COSTLY})")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="worker processes, 1 runs in this process (default: the number of CPUs)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_common(p, out_default="reports")
+    p.set_defaults(func=run)
+
+
+def _controllers(spec: str | None) -> tuple[list[str], list[str]]:
+    """Chosen controllers and notes on those left out."""
+    status = available_controllers()
+    if spec is None:
+        return [c for c, s in status.items() if s == "ok"], \
+            [f"`{c}` is not in this run: {s}" for c, s in status.items() if s != "ok"]
+    chosen = [c.strip() for c in spec.split(",") if c.strip()]
+    for c in chosen:
+        if c not in status:
+            raise ValueError(f"unknown controller {c!r}; valid: {', '.join(status)}")
+        if status[c] != "ok":
+            raise ValueError(f"controller {c!r} is {status[c]}")
+    return chosen, []
+
+
+def _tasks(cfg: Config, controllers: list[str], specs: str, costly: str) -> list[Task]:
+    cheap_sc = select(cfg, specs.split(","))
+    costly_sc = select(cfg, costly.split(","))
+    tasks = []
+    for c in controllers:
+        for sc in costly_sc if c in COSTLY else cheap_sc:
+            if c == OCP and sc.plant:
+                continue  # the bound is computed on the model, mismatch has no bound
+            tasks.append(Task(c, sc))
+    return tasks
+
+
+def _scenario_rows(cfg: Config, tasks: list[Task]) -> list[list[Any]]:
+    rows = []
+    for fam in FAMILIES:
+        names = list(dict.fromkeys(t.scenario.name for t in tasks if t.scenario.family == fam))
+        if names:
+            rows.append([fam, f"{len(names)} of {len(family(cfg, fam))}",
+                         next(t.scenario for t in tasks if t.scenario.name == names[0]).describe()])
+    return rows
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    cfg = config_from(args)
+    controllers, notes = _controllers(args.controllers)
+    if "base" not in controllers:
+        raise ValueError("the base controller is needed (residuals, claims); add it to --controllers")
+    tasks = _tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
+    out = Path(args.out)
+    folder = RunFolder(out, run_key(cfg))
+    target = out
+    if not args.force and any((out / f).exists() for f in REPORT_FILES):
+        target = folder.path
+        print(f"afe compare: {out / 'report.md'} exists; writing the new report into {target} "
+              "(use --force to replace it)", file=sys.stderr)
+    resumed = sum(folder.done(t) for t in tasks)
+    records = run_suite(cfg, tasks, folder, workers=args.workers, scheduler=args.scheduler,
+                        progress=not args.no_progress)
+    trajs: dict[str, dict] = {}
+    for t in tasks:
+        if t.scenario.name in TRAJ_SCENARIOS:
+            tr = folder.trajectory(t)
+            if tr is not None:
+                trajs.setdefault(t.scenario.name, {})[t.controller] = tr
+    costly_here = [c for c in controllers if c in COSTLY]
+    notes = [f"Controllers: {', '.join(controllers)}. "
+             f"{', '.join(costly_here) or 'The costly controllers (' + ', '.join(COSTLY) + ')'} "
+             f"run on `{args.costly_scenarios}` only (their cost per run is high; the default keeps the "
+             "whole suite under 10 minutes on 2 cores); the others on "
+             f"`{args.scenarios}`."] + notes
+    notes.append("Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
+                 "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
+                 "is not computed for them.")
+    notes.append("Residuals compare each run with the base controller's run on the same scenario; "
+                 "`residual_v_dc` is the largest difference over the last grid period of the horizon.")
+    command = (f"afe compare --controllers {','.join(controllers)} --scenarios {args.scenarios} "
+               f"--costly-scenarios {args.costly_scenarios}")
+    meta = {"command": command,
+            "run_time_s": 0.0, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.workers} workers"
+            + (f", Dask {args.scheduler}" if args.scheduler else ""),
+            "run_key": folder.key, "computed": len(tasks) - resumed, "resumed": resumed, "notes": notes,
+            "scenarios": _scenario_rows(cfg, tasks)}
+    meta["run_time_s"] = time.perf_counter() - t0
+    target.mkdir(parents=True, exist_ok=True)
+    paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
+    if args.json:
+        print_json({"meta": meta, "records": records, "files": [str(p) for p in paths]})
+    else:
+        print((target / "report.md").read_text().split("## First fault")[0])
+        print(f"wrote {len(paths)} files under {target} in {time.perf_counter() - t0:.0f} s")
+    return 0

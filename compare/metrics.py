@@ -1,0 +1,178 @@
+"""Metrics of the compare suite on top of :func:`ocp.metrics.trajectory_metrics`.
+
+Adds what a per-trajectory summary cannot give alone: the spectrum of the
+grid current during a fault (peaks at the harmonics the paper discusses and
+the THD), the residual against the base controller's trajectory on the same
+scenario (the steady-state guarantee of rPB), the computation time per
+control step, and the longest excursion of ``|i_g|`` above ``i_max``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ocp.closed_loop import SIGNALS
+from ocp.metrics import longest_run, trajectory_metrics
+from ocp.params import Config
+
+__all__ = ["PEAKS_HZ", "amplitude_spectrum", "harmonic_content", "current_spectrum", "residual",
+           "step_time_metrics", "slice_trajectory", "scenario_metrics", "modulation_norm"]
+
+#: frequencies of the peaks reported in paper Section 4, Hz
+PEAKS_HZ = (50, 150, 250, 550, 650)
+
+
+def amplitude_spectrum(x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
+    """Single-sided amplitude spectrum of a real signal.
+
+    Parameters
+    ----------
+    x : (n,) samples
+    h : sampling period, s
+
+    Returns
+    -------
+    freqs : (n//2 + 1,) Hz
+    amp : (n//2 + 1,) amplitude in the unit of ``x``: a sine of amplitude A on a
+        bin gives A there (the DC bin gives the mean).
+    """
+    x = np.asarray(x, dtype=float)
+    n = x.shape[0]
+    amp = np.abs(np.fft.rfft(x)) / n
+    amp[1:] *= 2.0
+    if n % 2 == 0:
+        amp[-1] /= 2.0  # the Nyquist bin has no mirror image
+    return np.fft.rfftfreq(n, h), amp
+
+
+def harmonic_content(x: np.ndarray, h: float, f0: float, peaks: tuple[float, ...] = PEAKS_HZ) -> dict[str, float]:
+    """Amplitudes at ``peaks`` and the THD of ``x`` over whole periods of ``f0``.
+
+    The signal is cut to the largest whole number of fundamental periods so
+    that every harmonic of ``f0`` falls on a bin (no leakage).
+
+    Parameters
+    ----------
+    x : (n,) samples, at least one period of ``f0``
+    h : sampling period, s
+    f0 : fundamental, Hz
+
+    Returns
+    -------
+    ``peak_<f>`` : amplitude at f Hz (unit of ``x``) for each of ``peaks``;
+    ``thd`` : ``sqrt(sum_{k>=2} A_{k f0}^2) / A_{f0}`` over the harmonics below Nyquist.
+    NaN everywhere when ``x`` is shorter than one period.
+    """
+    per = int(round(1.0 / (f0 * h)))
+    n = (len(x) // per) * per
+    if n == 0:
+        return {**{f"peak_{int(f)}": math.nan for f in peaks}, "thd": math.nan}
+    freqs, amp = amplitude_spectrum(np.asarray(x, dtype=float)[:n], h)
+    df = freqs[1]
+    out = {f"peak_{int(f)}": float(amp[int(round(f / df))]) if f / df < len(amp) else math.nan for f in peaks}
+    step = n // per  # bins per harmonic
+    fund = amp[step]
+    harm = amp[2 * step::step]
+    out["thd"] = float(np.sqrt(np.sum(harm ** 2)) / fund) if fund > 0 else math.nan
+    return out
+
+
+def current_spectrum(traj: dict[str, np.ndarray], cfg: Config, start: int, end: int) -> dict[str, float]:
+    """Harmonic content of ``i_g`` alpha and beta while a fault is active on steps ``[start, end)``.
+
+    Uses the states ``eta[start+1 .. end]``, the ones the faulted grid drives.
+    Keys are ``i_a_peak_50``, ..., ``i_a_thd``, ``i_b_...``; amplitudes in A.
+    """
+    seg = traj["eta"][start + 1:end + 1]
+    p = cfg.drive
+    out = {}
+    for name, k in (("i_a", 2), ("i_b", 3)):
+        for key, val in harmonic_content(seg[:, k], p.h, p.f_grid).items():
+            out[f"{name}_{key}"] = val
+    return out
+
+
+def residual(traj: dict[str, np.ndarray], base: dict[str, np.ndarray], cfg: Config, after: int) -> dict[str, float]:
+    """Distance to the base trajectory after step ``after`` (the end of the last fault).
+
+    Returns
+    -------
+    ``residual_v_dc_peak`` : max ``|v_dc - v_dc_base|`` after ``after``, V;
+    ``residual_v_dc`` : the same over the last grid period of the horizon, V;
+    ``residual_i_g`` : max ``|i_g - i_g_base|`` (vector norm) over the last grid period, A;
+    ``residual_rel`` : max over states of ``|eta - eta_base| / max|eta_base|`` over the
+    last grid period (dimensionless). Zero for the base controller itself.
+    """
+    eta, ref = traj["eta"], base["eta"]
+    if eta.shape != ref.shape:
+        raise ValueError(f"trajectory {eta.shape} and base {ref.shape} differ in shape")
+    diff = eta - ref
+    last = slice(max(eta.shape[0] - cfg.drive.steps_per_period, after + 1), None)
+    scale = np.maximum(np.abs(ref).max(axis=0), 1e-12)
+    return {
+        "residual_v_dc_peak": float(np.abs(diff[after + 1:, 1]).max()),
+        "residual_v_dc": float(np.abs(diff[last, 1]).max()),
+        "residual_i_g": float(np.hypot(diff[last, 2], diff[last, 3]).max()),
+        "residual_rel": float((np.abs(diff[last]) / scale).max()),
+    }
+
+
+def step_time_metrics(step_time: np.ndarray, h: float) -> dict[str, float]:
+    """Median and 95th percentile of the computation time per control step, s, and their ratio to ``h``."""
+    st = np.asarray(step_time, dtype=float)
+    med, p95 = float(np.median(st)), float(np.percentile(st, 95))
+    return {"step_time_median": med, "step_time_p95": p95, "step_time_ratio": med / h,
+            "step_time_p95_ratio": p95 / h}
+
+
+def slice_trajectory(traj: dict[str, np.ndarray], a: int, b: int) -> dict[str, np.ndarray]:
+    """The part of a trajectory on steps ``[a, b)``: ``eta[a..b]``, ``d``/``u``/``signals[a..b-1]``.
+
+    Feeding it to :func:`ocp.metrics.trajectory_metrics` gives the figures of
+    the states ``eta[a+1..b]``, i.e. of a fault window.
+    """
+    out = {"eta": traj["eta"][a:b + 1]}
+    for k in ("d", "u", "signals", "step_time"):
+        if k in traj:
+            out[k] = traj[k][a:b]
+    return out
+
+
+def modulation_norm(traj: dict[str, np.ndarray]) -> np.ndarray:
+    """(T,) ``|m_g|`` after saturation, from the signals."""
+    k = SIGNALS.index("m_a")
+    return np.hypot(traj["signals"][:, k], traj["signals"][:, k + 1])
+
+
+def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int, int] | None,
+                     base: dict[str, np.ndarray] | None = None, after: int | None = None) -> dict[str, float]:
+    """All metrics of the suite for one controller on one scenario.
+
+    Parameters
+    ----------
+    traj : trajectory of :func:`ocp.closed_loop.simulate` (plus ``step_time`` (T,) s if any)
+    cfg : the drive the trajectory ran on (bands, limits, step)
+    fault : ``(start, end)`` steps of the fault whose current spectrum is reported, or None
+    base : the base controller's trajectory on the same scenario, for the residual
+    after : step after which the residual is measured (default: the fault end)
+
+    Returns
+    -------
+    The keys of :func:`ocp.metrics.trajectory_metrics`, plus ``longest_above_i_max`` (s),
+    the spectrum keys of :func:`current_spectrum`, the residual keys of :func:`residual`
+    and the step-time keys of :func:`step_time_metrics`; NaN where not applicable.
+    """
+    p = cfg.drive
+    out = trajectory_metrics(traj, cfg)
+    i_norm = np.hypot(traj["eta"][1:, 2], traj["eta"][1:, 3])
+    out["longest_above_i_max"] = float(longest_run(i_norm > p.i_max) * p.h)
+    if fault is not None:
+        out.update(current_spectrum(traj, cfg, *fault))
+    if base is not None:
+        end = after if after is not None else (fault[1] if fault is not None else 0)
+        out.update(residual(traj, base, cfg, end))
+    if "step_time" in traj:
+        out.update(step_time_metrics(traj["step_time"], p.h))
+    return out

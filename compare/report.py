@@ -1,0 +1,376 @@
+"""The compare report: ``report.md`` with tables and figures, ``metrics.csv``, ``metrics.json``.
+
+The numbers come from the suite's records (one per controller and scenario,
+see :mod:`compare.suite`); the figures and the "paper claims vs measured"
+table from the kept trajectories of the test profile. Every file is written
+atomically.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ocp.metrics import trajectory_metrics
+from ocp.params import Config
+from ocp.scenarios import Profile
+
+from . import figures
+from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
+
+__all__ = ["Claim", "paper_claims", "metrics_table", "write_report", "REPORT_FILES"]
+
+REPORT_FILES = ("report.md", "metrics.csv", "metrics.json")
+Trajs = dict[str, dict[str, np.ndarray]]
+
+#: columns of the headline table: metric key, header, scale, unit
+HEADLINE = (("v_dc_min", "v_dc min [V]", 1.0), ("time_outside_band", "outside band [ms]", 1e3),
+            ("longest_violation", "longest violation [ms]", 1e3), ("time_below_v_low", "< 4800 V [ms]", 1e3),
+            ("i_g_max", "max abs(i_g) [A]", 1.0), ("time_above_i_max", "> i_max [ms]", 1e3),
+            ("time_m_saturated", "m saturated [ms]", 1e3), ("speed_drop_pct", "speed drop [%]", 1.0),
+            ("loss_nom", "loss nom", 1.0), ("loss_v", "loss v_dc", 1.0), ("loss_i", "loss i_g", 1.0),
+            ("cost", "cost", 1.0))
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of paper Section 4, what was measured here, and whether it holds."""
+
+    claim: str
+    measured: str
+    verdict: str
+
+
+def _fmt(x: Any, digits: int = 4) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if isinstance(x, (int, np.integer)) and not isinstance(x, bool):
+        return str(x)
+    x = float(x)
+    if x == 0.0:
+        return "0"
+    if abs(x) >= 1e5 or abs(x) < 1e-3:
+        return f"{x:.{digits - 1}e}"
+    return f"{x:.{digits}g}"
+
+
+def _verdict(ok: bool | None) -> str:
+    return "not measured" if ok is None else ("holds" if ok else "does not hold")
+
+
+def paper_claims(trajs: Trajs, cfg: Config, profile: Profile) -> list[Claim]:
+    """The claims of paper Section 4 checked on the test profile.
+
+    Parameters
+    ----------
+    trajs : trajectories on the test profile keyed by controller; ``base`` and ``rpb`` are used
+    profile : the test profile (two faults)
+
+    Returns
+    -------
+    One :class:`Claim` per claim, in the order of the paper; "not measured" where a
+    controller it needs is missing.
+    """
+    p = cfg.drive
+    per = p.steps_per_period
+    base, rpb = trajs.get("base"), trajs.get("rpb")
+    f1, f2 = profile.faults[0], profile.faults[1]
+    T = profile.steps
+    # each fault with its recovery, up to the next event
+    win1, win2 = (f1.start, f2.start), (f2.start, T)
+
+    def on(tr: dict[str, np.ndarray] | None, win: tuple[int, int]) -> dict[str, float] | None:
+        return None if tr is None else trajectory_metrics(slice_trajectory(tr, *win), cfg)
+
+    b1, b2, r1, r2 = on(base, win1), on(base, win2), on(rpb, win1), on(rpb, win2)
+    full_r = trajectory_metrics(rpb, cfg) if rpb is not None else None
+    claims = []
+
+    def add(text: str, measured: Callable[[], str], ok: Callable[[], bool], needs: tuple[Any, ...]) -> None:
+        have = all(x is not None for x in needs)
+        claims.append(Claim(text, measured() if have else "-", _verdict(ok() if have else None)))
+
+    add("with rPB, v_dc never goes below 0.975 v_ref (test profile)",
+        lambda: f"rPB v_dc min {full_r['v_dc_min']:.1f} V (bound {p.v_min:.0f} V)",
+        lambda: full_r["v_dc_min"] >= p.v_min, (full_r,))
+    add("without rPB, v_dc goes below 4800 V in the first fault",
+        lambda: f"base v_dc min {b1['v_dc_min']:.1f} V; {1e3 * b1['time_below_v_low']:.0f} ms below 4800 V",
+        lambda: b1["v_dc_min"] < 4800.0, (b1,))
+    add("without rPB, the band is violated for more than 300 ms in the first fault",
+        lambda: f"base longest violation {1e3 * b1['longest_violation']:.0f} ms, "
+                f"{1e3 * b1['time_outside_band']:.0f} ms in all",
+        lambda: b1["longest_violation"] > 0.3, (b1,))
+    dur2 = (f2.end - f2.start) * p.h
+    add("in the second fault the base controller mostly keeps v_dc within the band",
+        lambda: f"base outside band {1e3 * b2['time_outside_band']:.0f} ms of a {1e3 * dur2:.0f} ms fault; "
+                f"v_dc min {b2['v_dc_min']:.1f} V",
+        lambda: b2["time_outside_band"] < 0.5 * dur2, (b2,))
+    add("in the second fault rPB keeps v_dc closer to its nominal value than the base",
+        lambda: f"v_dc min: rPB {r2['v_dc_min']:.1f} V, base {b2['v_dc_min']:.1f} V",
+        lambda: r2["v_dc_min"] > b2["v_dc_min"], (r2, b2))
+
+    def between() -> dict[str, float]:
+        return residual(slice_trajectory(rpb, 0, f2.start), slice_trajectory(base, 0, f2.start), cfg, f1.end)
+
+    add("between the faults the trajectories with and without rPB converge to the same one",
+        lambda: f"last period before fault 2: max dv_dc {between()['residual_v_dc']:.3g} V, "
+                f"max d i_g {between()['residual_i_g']:.3g} A (peak dv_dc after fault 1 "
+                f"{between()['residual_v_dc_peak']:.3g} V)",
+        lambda: between()["residual_v_dc"] < 1e-3 * p.v_ref and between()["residual_i_g"] < 1e-3 * p.i_max,
+        (rpb, base))
+
+    def i_peaks() -> dict[str, float]:
+        return scenario_metrics(rpb, cfg, None)
+
+    add("with rPB, |i_g| exceeds i_max only in brief, minor peaks (here: none longer than a grid period, "
+        "none above 1.05 i_max)",
+        lambda: f"rPB max abs(i_g) {i_peaks()['i_g_max']:.0f} A ({i_peaks()['i_g_max'] / p.i_max:.3f} i_max), "
+                f"{1e3 * i_peaks()['time_above_i_max']:.1f} ms above in all, longest "
+                f"{1e3 * i_peaks()['longest_above_i_max']:.1f} ms",
+        lambda: i_peaks()["longest_above_i_max"] <= per * p.h and i_peaks()["i_g_max"] <= 1.05 * p.i_max,
+        (rpb,))
+
+    def spectra() -> tuple[dict[str, float], dict[str, float]]:
+        return current_spectrum(base, cfg, f1.start, f1.end), current_spectrum(rpb, cfg, f1.start, f1.end)
+
+    def low_ratios() -> dict[str, float]:
+        sb, sr = spectra()
+        return {f"{ax} {f}": sr[f"i_{ax}_peak_{f}"] / sb[f"i_{ax}_peak_{f}"] for ax in "ab" for f in (150, 250)}
+
+    add("the 150 Hz and 250 Hz harmonics are similar with and without rPB (here: ratio within 0.67..1.5)",
+        lambda: "rPB/base: " + ", ".join(f"{k.replace('a ', 'alpha ').replace('b ', 'beta ')} Hz {v:.2f}"
+                                         for k, v in low_ratios().items()),
+        lambda: all(0.67 <= v <= 1.5 for v in low_ratios().values()), (rpb, base))
+
+    def high() -> str:
+        sb, sr = spectra()
+        return "; ".join(f"beta {f} Hz: rPB {sr[f'i_b_peak_{f}']:.1f} A, base {sb[f'i_b_peak_{f}']:.1f} A"
+                         for f in (550, 650)) + f"; rPB beta 50 Hz {sr['i_b_peak_50']:.0f} A"
+
+    def high_ok() -> bool:
+        sb, sr = spectra()
+        return all(sr[f"i_b_peak_{f}"] > sb[f"i_b_peak_{f}"] and sr[f"i_b_peak_{f}"] < 0.1 * sr["i_b_peak_50"]
+                   for f in (550, 650))
+
+    add("with rPB, peaks appear at 550 Hz and 650 Hz in i_g beta, well below the 50 Hz peak "
+        "(here: above the base's, below 10 % of 50 Hz)", high, high_ok, (rpb, base))
+    add("the speed drops by at most about 0.1 %, the same with and without rPB "
+        "(here: <= 0.15 %, differing by <= 10 %)",
+        lambda: f"base {b1['speed_drop_pct']:.4f} %, rPB {r1['speed_drop_pct']:.4f} %",
+        lambda: max(b1["speed_drop_pct"], r1["speed_drop_pct"]) <= 0.15
+        and abs(b1["speed_drop_pct"] - r1["speed_drop_pct"]) <= 0.1 * b1["speed_drop_pct"], (b1, r1))
+
+    onset = slice(f1.start, f1.start + 2 * per)
+    pre = slice(f1.start - per, f1.start)
+
+    def mg() -> tuple[float, float, float]:
+        mb, mr = modulation_norm(base), modulation_norm(rpb)
+        return float(mr[onset].max()), float(mb[onset].max()), float(mb[pre].mean())
+
+    add("at the fault onset |m_g| reaches its limit with rPB, while the base's decreases "
+        "(here: first two grid periods of fault 1)",
+        lambda: f"max abs(m_g): rPB {mg()[0]:.4f}, base {mg()[1]:.4f} (limit {p.m_max:.4f}; "
+                f"base mean in the period before {mg()[2]:.4f})",
+        lambda: mg()[0] >= (1 - 1e-6) * p.m_max and mg()[1] < p.m_max, (rpb, base))
+    return claims
+
+
+def _columns(records: list[dict[str, Any]]) -> list[str]:
+    keys: dict[str, None] = {}
+    for rec in records:
+        keys.update(dict.fromkeys(rec["metrics"]))
+    return list(keys)
+
+
+def metrics_table(records: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of ``metrics.csv``: one row per (controller, scenario), every metric a column."""
+    cols = _columns(records)
+    header = ["controller", "scenario", "family", "wall_s", *cols, "bound_cost", "bound_status"]
+    rows = []
+    for rec in records:
+        b = rec.get("bound", {})
+        rows.append([rec["controller"], rec["scenario"], rec["family"], rec["wall_s"],
+                     *[rec["metrics"].get(c, math.nan) for c in cols], b.get("cost", ""), b.get("status", "")])
+    return header, rows
+
+
+def _write_text(path: Path, text: str) -> Path:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+    return path
+
+
+def _md_table(header: list[str], rows: list[list[Any]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(c.replace("|", "\\|") if isinstance(c, str) else _fmt(c) for c in r) + " |"
+              for r in rows]
+    return "\n".join(lines)
+
+
+def _by(records: list[dict[str, Any]], **match: str) -> list[dict[str, Any]]:
+    return [r for r in records if all(r[k] == v for k, v in match.items())]
+
+
+def _controllers(records: list[dict[str, Any]]) -> list[str]:
+    return list(dict.fromkeys(r["controller"] for r in records))
+
+
+def _headline(records: list[dict[str, Any]], scenario: str) -> str:
+    rows = [[r["controller"], *[r["metrics"].get(k, math.nan) * s for k, _, s in HEADLINE]]
+            for r in _by(records, scenario=scenario)]
+    return _md_table(["controller", *[h for _, h, _ in HEADLINE]], rows)
+
+
+def _family_summary(records: list[dict[str, Any]]) -> str:
+    rows = []
+    for fam in dict.fromkeys(r["family"] for r in records):
+        for c in _controllers(records):
+            rs = _by(records, family=fam, controller=c)
+            if not rs:
+                continue
+            m = {k: np.array([r["metrics"].get(k, math.nan) for r in rs], dtype=float)
+                 for k in ("cost", "v_dc_min", "longest_violation", "time_above_i_max", "residual_v_dc")}
+            rows.append([fam, c, len(rs), float(np.mean(m["cost"])), float(np.median(m["cost"])),
+                         float(np.max(m["cost"])), float(np.min(m["v_dc_min"])),
+                         1e3 * float(np.max(m["longest_violation"])),
+                         int(np.sum(m["longest_violation"] > 0.3)), 1e3 * float(np.max(m["time_above_i_max"])),
+                         float(np.nanmax(m["residual_v_dc"])) if np.isfinite(m["residual_v_dc"]).any() else math.nan])
+    return _md_table(["family", "controller", "n", "cost mean", "cost median", "cost max", "v_dc min [V]",
+                      "longest violation max [ms]", "runs > 300 ms", "> i_max max [ms]",
+                      "residual v_dc at T max [V]"], rows)
+
+
+def _step_times(records: list[dict[str, Any]], h: float) -> str:
+    rows = []
+    for c in _controllers(records):
+        rs = [r for r in _by(records, controller=c) if math.isfinite(r["metrics"].get("step_time_median", math.nan))]
+        if not rs:
+            continue
+        med = float(np.median([r["metrics"]["step_time_median"] for r in rs]))
+        p95 = float(np.max([r["metrics"]["step_time_p95"] for r in rs]))
+        rows.append([c, len(rs), 1e6 * med, 1e6 * p95, med / h, p95 / h])
+    if not rows:
+        return "No controller of this run reports a computation time per step."
+    return _md_table(["controller", "runs", "median [us]", "p95, worst run [us]", "median / h",
+                      "p95 / h"], rows)
+
+
+def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
+    keys = [f"peak_{f}" for f in (50, 150, 250, 550, 650)] + ["thd"]
+    rows = []
+    for r in _by(records, scenario=scenario):
+        for ax, lab in (("i_a", "alpha"), ("i_b", "beta")):
+            rows.append([r["controller"], lab, *[r["metrics"].get(f"{ax}_{k}", math.nan) for k in keys]])
+    return _md_table(["controller", "axis", "50 Hz [A]", "150 Hz [A]", "250 Hz [A]", "550 Hz [A]",
+                      "650 Hz [A]", "THD"], rows)
+
+
+def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """``cost(controller) / cost(OCP bound)`` per scenario where the bound exists, by controller."""
+    bound = {r["scenario"]: r["metrics"]["cost"] for r in _by(records, controller="ocp")}
+    out: dict[str, dict[str, float]] = {}
+    for r in records:
+        if r["controller"] != "ocp" and r["scenario"] in bound and bound[r["scenario"]] > 0:
+            out.setdefault(r["controller"], {})[r["scenario"]] = r["metrics"]["cost"] / bound[r["scenario"]]
+    return out
+
+
+def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config, test: Profile,
+                 out: Path, meta: dict[str, Any]) -> list[Path]:
+    """Write ``report.md``, ``metrics.csv``, ``metrics.json`` and ``figures/`` under ``out``.
+
+    Parameters
+    ----------
+    records : the suite's records (``controller``, ``scenario``, ``family``, ``metrics``, ...)
+    trajs : kept trajectories, ``trajs[scenario][controller]`` (``test`` and ``test_first``)
+    test : the test profile (for the fault windows of the figures and claims)
+    meta : run facts shown at the top of the report (``command``, ``run_time_s``, ``notes``, ...)
+
+    Returns
+    -------
+    The paths written.
+    """
+    out = Path(out)
+    figdir = out / "figures"
+    written: list[Path] = []
+    f1 = (test.faults[0].start, test.faults[0].end)
+    paper_pair = {k: v for k, v in trajs.get("test", {}).items() if k in ("base", "rpb")}
+    figs: list[tuple[str, Path]] = []
+    if paper_pair:
+        figs += [("v_dc with and without rPB, test profile", figures.fig_vdc(paper_pair, cfg, figdir / "vdc_test.png")),
+                 ("abs(i_g) with rPB (base for reference), test profile",
+                  figures.fig_ig(paper_pair, cfg, figdir / "ig_test.png")),
+                 ("spectra of i_g alpha and beta during the first fault",
+                  figures.fig_spectra(paper_pair, cfg, f1, figdir / "spectra_fault1.png")),
+                 ("abs(m_g) around the onset and the end of the first fault",
+                  figures.fig_modulation(paper_pair, cfg, f1, figdir / "mg_fault1.png")),
+                 ("all states, first 1.5 s (paper appendix)",
+                  figures.fig_full_state(paper_pair, cfg, figdir / "full_state.png"))]
+    if len(trajs.get("test_first", {})) > 1:
+        figs.append(("every controller and the OCP bound, first fault of the test profile",
+                     figures.fig_bound_traces(trajs["test_first"], cfg, figdir / "bound_traces.png")))
+    held = {c: np.array([r["metrics"]["cost"] for r in _by(records, family="heldout", controller=c)])
+            for c in _controllers(records)}
+    held = {c: v for c, v in held.items() if len(v)}
+    if held:
+        figs.append(("cost over the held-out faults per controller",
+                     figures.fig_cost_distribution(held, figdir / "cost_heldout.png")))
+    ratios = bound_ratios(records)
+    if ratios:
+        figs.append(("cost over the OCP bound per scenario", figures.fig_bound_ratio(ratios, figdir / "bound_ratio.png")))
+    written += [p for _, p in figs]
+
+    header, rows = metrics_table(records)
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows([header, *[[("" if isinstance(v, float) and not math.isfinite(v)
+                                                               else repr(v) if isinstance(v, float) else v)
+                                                              for v in row] for row in rows]])
+    written.append(_write_text(out / "metrics.csv", buf.getvalue()))
+    claims = paper_claims(trajs.get("test", {}), cfg, test) if trajs.get("test") else []
+    clean = [{**r, "metrics": {k: (v if math.isfinite(v) else None) for k, v in r["metrics"].items()}}
+             for r in records]
+    written.append(_write_text(out / "metrics.json", json.dumps(
+        {"meta": meta, "records": clean, "claims": [c.__dict__ for c in claims]}, indent=1)))
+
+    md = [f"# Compare report\n", f"Generated by `{meta.get('command', 'afe compare')}`; the runs took "
+          f"{meta.get('run_time_s', math.nan):.0f} s ({meta.get('machine', '')}). Run folder key "
+          f"`{meta.get('run_key', '')}`; {meta.get('computed', 0)} runs computed, {meta.get('resumed', 0)} resumed.\n"]
+    md += [f"- {n}" for n in meta.get("notes", [])]
+    md += ["", "## Headline: the paper's test profile\n", _headline(records, "test"), "",
+           "## First fault of the test profile, every controller and the OCP bound\n",
+           f"Steps 0 to {trajs.get('test_first', {}).get('base', {}).get('eta', np.zeros((1,))).shape[0] - 1} "
+           "(the first fault and its recovery): where the costly controllers run.\n",
+           _headline(records, "test_first"), "",
+           "## Paper claims vs. measured here (Section 4)\n"]
+    md.append(_md_table(["claim (paper Section 4)", "measured here", "verdict"],
+                        [[c.claim, c.measured, c.verdict] for c in claims]) if claims else
+              "Not measured: the test profile is not in this run.")
+    md += ["", "## Per scenario family\n", _family_summary(records), "",
+           "## Spectrum of i_g during the first fault of the test profile\n",
+           "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "
+           "2 kHz.\n", _spectrum_table(records, "test"), "",
+           "## Computation time per control step\n",
+           f"h = {1e6 * cfg.drive.h:.0f} us. Measured in the suite's worker processes, which share the "
+           "machine's cores with each other, so these are upper estimates.\n",
+           _step_times(records, cfg.drive.h), ""]
+    if ratios:
+        md += ["## Cost over the OCP bound\n",
+               _md_table(["controller", *sorted({s for r in ratios.values() for s in r})],
+                         [[c, *[r.get(s, math.nan) for s in sorted({s for r in ratios.values() for s in r})]]
+                          for c, r in ratios.items()]), ""]
+    md += ["## Figures\n"]
+    md += [f"### {cap}\n\n![{cap}]({p.relative_to(out).as_posix()})\n" for cap, p in figs]
+    md += ["## Scenarios\n", _md_table(["family", "scenarios", "example"], meta.get("scenarios", [])), "",
+           "All metrics of every run are in `metrics.csv` and `metrics.json` (times in s, voltages in V, "
+           "currents in A, speed drop in %; the cost is the mean per-step loss of the spec)."]
+    written.append(_write_text(out / "report.md", "\n".join(md) + "\n"))
+    return written

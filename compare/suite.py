@@ -1,0 +1,262 @@
+"""Running controllers x scenarios: in parallel, resumable, one result file per run.
+
+A run folder ``<out>/runs/<key>/`` holds one JSON per (controller, scenario)
+(and an ``.npz`` trajectory for the scenarios the figures need), written
+atomically as each run completes; the JSON is the completion marker. The key
+hashes the configuration and the code the results depend on (``ocp/``,
+``rpb/`` with its checkpoints, the controller registry and the suite
+itself), so a stopped suite resumes where it stopped and a changed model
+never reuses stale results. Nothing in a run folder is ever overwritten.
+
+The offline OCP bound is not a controller of the registry: its open-loop
+``u`` comes from the cache of :mod:`ocp.bounds` (computed when missing) and is
+replayed on the exact closed loop here.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+import math
+import os
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator
+
+import numpy as np
+from tqdm import tqdm
+
+from afe.controllers import CONTROLLERS, get_runner, run_base
+from ocp.closed_loop import simulate
+from ocp.params import Config, config_hash
+from ocp.scenarios import disturbance
+from ocp.steady_state import operating_point
+
+from .metrics import scenario_metrics
+from .scenarios import Scenario
+
+__all__ = ["OCP", "COSTLY", "TRAJ_SCENARIOS", "Task", "available_controllers", "run_key", "RunFolder",
+           "run_task", "run_suite"]
+
+#: the name of the offline bound in the suite (not a closed-loop controller)
+OCP = "ocp"
+#: controllers that run only on the costly subset of scenarios
+COSTLY = ("mpc", "mpc-oracle", OCP)
+#: scenarios whose trajectories are kept for the figures
+TRAJ_SCENARIOS = ("test", "test_first")
+
+
+@dataclass(frozen=True)
+class Task:
+    """One controller on one scenario."""
+
+    controller: str
+    scenario: Scenario
+
+    @property
+    def stem(self) -> str:
+        return f"{self.controller}__{self.scenario.name}"
+
+
+def available_controllers() -> dict[str, str]:
+    """Every controller of the suite that can be imported now, with why the others cannot."""
+    status = {}
+    for name in (*CONTROLLERS, OCP):
+        try:
+            if name == OCP:
+                importlib.import_module("ocp.bounds").bound_profiles
+            else:
+                get_runner(name)
+            status[name] = "ok"
+        except (ImportError, AttributeError) as exc:
+            status[name] = f"not available ({exc})"
+    return status
+
+
+def _code_files(root: Path) -> Iterator[Path]:
+    for pkg in ("ocp", "rpb"):
+        for p in sorted((root / pkg).rglob("*")):
+            if p.suffix in (".py", ".safetensors", ".json") and "__pycache__" not in p.parts:
+                yield p
+    yield root / "afe" / "controllers.py"
+    for name in ("metrics.py", "scenarios.py", "suite.py"):
+        yield root / "compare" / name
+
+
+def run_key(cfg: Config) -> str:
+    """Hash of the configuration and of the code the results depend on (16 hex digits)."""
+    root = Path(__file__).resolve().parent.parent
+    h = hashlib.sha256(config_hash(cfg, tuple(cfg.to_dict())).encode())
+    for p in _code_files(root):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _finite(x: Any) -> Any:
+    """NaN and infinities as None, so that the JSON is standard."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    return x
+
+
+def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    with open(path, "wb") as fh:  # a file object, or numpy appends ".npz" to the temporary name
+        np.savez_compressed(fh, **arrays)
+
+
+def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    write(tmp)
+    tmp.replace(path)
+
+
+class RunFolder:
+    """The per-run result files of one suite key under ``<out>/runs/<key>/``."""
+
+    def __init__(self, out: Path, key: str) -> None:
+        self.path = Path(out) / "runs" / key
+        self.key = key
+
+    def json_path(self, task: Task) -> Path:
+        return self.path / f"{task.stem}.json"
+
+    def traj_path(self, task: Task) -> Path:
+        return self.path / f"{task.stem}.npz"
+
+    def done(self, task: Task) -> bool:
+        return self.json_path(task).exists()
+
+    def write(self, task: Task, record: dict[str, Any], traj: dict[str, np.ndarray] | None) -> None:
+        """Store a finished run: the trajectory first, then the JSON that marks it complete."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        if traj is not None:
+            _atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
+        _atomic_write(self.json_path(task), lambda p: p.write_text(json.dumps(_finite(record), indent=1)))
+
+    def read(self, task: Task) -> dict[str, Any]:
+        rec = json.loads(self.json_path(task).read_text())
+        rec["metrics"] = {k: math.nan if v is None else v for k, v in rec["metrics"].items()}
+        return rec
+
+    def trajectory(self, task: Task) -> dict[str, np.ndarray] | None:
+        p = self.traj_path(task)
+        if not p.exists():
+            return None
+        with np.load(p) as z:
+            return {k: z[k] for k in z.files}
+
+
+def _record(task: Task, metrics: dict[str, float], wall_s: float, **extra: Any) -> dict[str, Any]:
+    sc = task.scenario
+    return {"controller": task.controller, "scenario": sc.name, "family": sc.family,
+            "description": sc.describe(), "wall_s": wall_s, "metrics": metrics, **extra}
+
+
+def _base_trajectory(cfg: Config, sc: Scenario) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    plant = sc.plant_cfg(cfg) or cfg
+    eta0 = operating_point(plant)
+    return eta0, run_base(cfg, sc.profile, eta0, plant_cfg=plant)
+
+
+def run_task(cfg: Config, task: Task) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """Simulate one closed-loop controller on one scenario; ``(record, trajectory)``.
+
+    The trajectory comes back only for the scenarios of :data:`TRAJ_SCENARIOS`.
+    The controller knows ``cfg``; the plant is the scenario's (model mismatch).
+    The initial state is the plant's own operating point. Metrics use the
+    plant's drive parameters and the base controller's run for the residual.
+    """
+    sc = task.scenario
+    plant = sc.plant_cfg(cfg)
+    t0 = time.perf_counter()
+    eta0, base = _base_trajectory(cfg, sc)
+    if task.controller == "base":
+        traj = base
+    else:
+        t0 = time.perf_counter()
+        traj = get_runner(task.controller)(cfg, sc.profile, eta0, plant_cfg=plant)
+    wall = time.perf_counter() - t0
+    metrics = scenario_metrics(traj, plant or cfg, sc.fault, base, sc.settled_after)
+    return _record(task, metrics, wall), traj if sc.name in TRAJ_SCENARIOS else None
+
+
+def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
+                 progress: bool) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray]]]:
+    """The OCP bound of each scenario (cached by :mod:`ocp.bounds`), replayed on the exact closed loop."""
+    if not tasks:
+        return
+    bounds = importlib.import_module("ocp.bounds")
+    if any(t.scenario.plant for t in tasks):
+        raise ValueError("the OCP bound is computed on the model; drop mismatch scenarios from its selection")
+    t0 = time.perf_counter()
+    sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers,
+                                 scheduler=scheduler, progress=progress)
+    wall = (time.perf_counter() - t0) / len(tasks)
+    for task, sol in zip(tasks, sols):
+        eta0, base = _base_trajectory(cfg, task.scenario)
+        traj = simulate(cfg, eta0, disturbance(task.scenario.profile, cfg.drive), np.asarray(sol["u"]))
+        metrics = scenario_metrics(traj, cfg, task.scenario.fault, base, task.scenario.settled_after)
+        extra = {k: sol[k] for k in ("cost", "status") if k in sol}
+        yield task, _record(task, metrics, wall, bound={k: (float(v) if k == "cost" else str(v))
+                                                         for k, v in extra.items()}), traj
+
+
+def _executor_results(cfg: Config, tasks: list[Task], workers: int,
+                      scheduler: str | None) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
+    """Results of :func:`run_task` in completion order: in process, in a process pool or on Dask."""
+    if scheduler:
+        from distributed import Client, as_completed
+
+        with Client(scheduler) as client:
+            futures = [client.submit(run_task, cfg, t, pure=False) for t in tasks]
+            for fut in as_completed(futures):
+                yield fut.result()
+        return
+    if workers <= 1:
+        for t in tasks:
+            yield run_task(cfg, t)
+        return
+    # spawn, not fork: the workers load torch and OpenMP runtimes that do not survive a fork
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        pending: set[Future] = {pool.submit(run_task, cfg, t) for t in tasks}
+        try:
+            while pending:
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    yield fut.result()
+        finally:
+            for fut in pending:
+                fut.cancel()
+
+
+def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers: int = 1,
+              scheduler: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
+    """Run every task not already in ``folder`` and return the records of all, in task order.
+
+    Each result is written as it completes, so a stopped suite keeps its
+    finished runs and the next call resumes. ``workers`` processes (1: in this
+    process) or the Dask scheduler at ``scheduler`` run the closed-loop
+    controllers; the OCP bounds use the same through :mod:`ocp.bounds`.
+    """
+    tasks = list(tasks)
+    todo = [t for t in tasks if not folder.done(t)]
+    closed = [t for t in todo if t.controller != OCP]
+    by_stem = {t.stem: t for t in todo}
+    with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
+        for record, traj in _executor_results(cfg, closed, workers, scheduler):
+            task = by_stem[f"{record['controller']}__{record['scenario']}"]
+            folder.write(task, record, traj)
+            bar.update()
+        for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == OCP], workers,
+                                               scheduler, progress):
+            folder.write(task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None)
+            bar.update()
+    return [folder.read(t) for t in tasks]

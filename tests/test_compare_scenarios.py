@@ -1,0 +1,51 @@
+"""The scenario families of the compare suite."""
+
+from __future__ import annotations
+
+import pytest
+
+from compare.scenarios import FAMILIES, FIRST_FAULT_RECOVERY, family, select
+from ocp.params import Config, ConfigError
+from ocp import scenarios as ocp_scenarios
+
+CFG = Config()
+
+
+def test_family_sizes_and_unique_names() -> None:
+    sizes = {f: len(family(CFG, f)) for f in FAMILIES}
+    assert sizes == {"test": 1, "test_first": 1, "heldout": CFG.scenarios.n_heldout, "symmetric": 3,
+                     "two_phase": 3, "load": 3, "mismatch": 4}
+    names = [s.name for f in FAMILIES for s in family(CFG, f)]
+    assert len(names) == len(set(names))
+
+
+def test_test_first_is_the_first_fault_and_its_recovery() -> None:
+    (sc,) = family(CFG, "test_first")
+    first = ocp_scenarios.test_profile(CFG).faults[0]
+    assert sc.profile.faults == (first,)
+    assert sc.profile.steps == first.end + FIRST_FAULT_RECOVERY
+    assert sc.fault == (first.start, first.end) and sc.settled_after == first.end
+
+
+def test_kinds_load_steps_and_mismatch() -> None:
+    assert {f.kind for s in family(CFG, "symmetric") for f in s.profile.faults} == {"symmetric"}
+    assert {f.kind for s in family(CFG, "two_phase") for f in s.profile.faults} == {"two_phase"}
+    for s in family(CFG, "load"):
+        (f,), (ls,) = s.profile.faults, s.profile.loads
+        assert f.start < ls.start < ls.end < f.end   # the load changes during the fault
+        assert s.plant_cfg(CFG) is None
+    c_up = next(s for s in family(CFG, "mismatch") if s.name == "mismatch_C+20")
+    plant = c_up.plant_cfg(CFG)
+    assert plant.drive.C == pytest.approx(1.2 * CFG.drive.C)
+    assert plant.drive.L == CFG.drive.L and plant.controller == CFG.controller
+
+
+def test_select_indices_and_order() -> None:
+    names = [s.name for s in select(CFG, ["heldout:0-2", "test", "heldout:1,5"])]
+    assert names == ["heldout_000", "heldout_001", "heldout_002", "test", "heldout_005"]
+
+
+@pytest.mark.parametrize("spec", ["nope", "heldout:100", "heldout:a-b", "heldout:3-1"])
+def test_select_rejects_bad_specs(spec: str) -> None:
+    with pytest.raises(ConfigError):
+        select(CFG, [spec])

@@ -1,0 +1,110 @@
+"""The compare suite end to end: runs, resume, parallel workers, the report files and their numbers."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from afe.cli import main
+from afe.controllers import get_runner
+from compare.scenarios import select
+from compare.suite import RunFolder, Task, available_controllers, run_key, run_suite
+from ocp.metrics import trajectory_metrics
+from ocp.params import load_config
+from ocp.steady_state import operating_point
+
+#: three short faults: 400-479 steps of phase C in 1000-step horizons
+SHORT = "[scenarios]\nfault_length = 400\nhorizon = 1000\n"
+
+
+@pytest.fixture()
+def short_cfg(tmp_path: Path) -> Path:
+    path = tmp_path / "short.toml"
+    path.write_text(SHORT)
+    return path
+
+
+def _csv(path: Path) -> list[dict[str, str]]:
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def _check_numbers(out: Path, cfg_path: Path, controllers: list[str]) -> None:
+    """Every CSV row equals trajectory_metrics of the same run, redone here."""
+    cfg = load_config(cfg_path)
+    rows = _csv(out / "metrics.csv")
+    assert {(r["controller"], r["scenario"]) for r in rows} == \
+        {(c, f"heldout_{i:03d}") for c in controllers for i in range(3)}
+    scen = {s.name: s for s in select(cfg, ["heldout:0-2"])}
+    for r in rows:
+        sc = scen[r["scenario"]]
+        traj = get_runner(r["controller"])(cfg, sc.profile, operating_point(cfg))
+        for k, v in trajectory_metrics(traj, cfg).items():
+            assert float(r[k]) == pytest.approx(v, rel=1e-9, abs=1e-12), (r["controller"], r["scenario"], k)
+        if r["controller"] == "base":
+            assert float(r["residual_v_dc"]) == 0.0
+    data = json.loads((out / "metrics.json").read_text())
+    assert len(data["records"]) == len(rows)
+    assert data["records"][0]["metrics"]["cost"] == float(rows[0]["cost"])
+
+
+def test_compare_base_end_to_end(tmp_path: Path, short_cfg: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "rep"
+    args = ["compare", "--config", str(short_cfg), "--controllers", "base", "--scenarios", "heldout:0-2",
+            "--workers", "1", "--out", str(out), "--no-progress"]
+    assert main(args) == 0
+    for f in ("report.md", "metrics.csv", "metrics.json", "figures/cost_heldout.png"):
+        assert (out / f).is_file(), f
+    _check_numbers(out, short_cfg, ["base"])
+    report = (out / "report.md").read_text()
+    assert "3 runs computed, 0 resumed" in report and "## Paper claims vs. measured here" in report
+    # a second run resumes every result and does not touch the existing report
+    before = (out / "report.md").stat().st_mtime_ns
+    assert main(args) == 0
+    assert (out / "report.md").stat().st_mtime_ns == before
+    folder = RunFolder(out, run_key(load_config(short_cfg)))
+    assert "0 runs computed, 3 resumed" in (folder.path / "report.md").read_text()
+    assert main([*args, "--force"]) == 0
+    assert (out / "report.md").stat().st_mtime_ns != before
+
+
+def test_compare_two_controllers_end_to_end(tmp_path: Path, short_cfg: Path) -> None:
+    status = available_controllers()
+    second = next((c for c in ("rpb", "mpc") if status[c] == "ok"), None)
+    if second is None:
+        pytest.skip("neither rpb nor mpc is available yet")
+    out = tmp_path / "rep"
+    assert main(["compare", "--config", str(short_cfg), "--controllers", f"base,{second}",
+                 "--scenarios", "heldout:0-2", "--costly-scenarios", "heldout:0-2", "--workers", "1",
+                 "--out", str(out), "--no-progress"]) == 0
+    _check_numbers(out, short_cfg, ["base", second])
+    rows = _csv(out / "metrics.csv")
+    assert all(float(r["step_time_median"]) > 0 for r in rows if r["controller"] == second)
+
+
+def test_stopped_suite_keeps_results_and_resumes(tmp_path: Path, short_cfg: Path) -> None:
+    cfg = load_config(short_cfg)
+    h = select(cfg, ["heldout:0-2"])
+    folder = RunFolder(tmp_path, "k")
+    good = [Task("base", h[0]), Task("base", h[1])]
+    with pytest.raises(ValueError, match="unknown controller"):
+        run_suite(cfg, [*good, Task("nope", h[2])], folder, progress=False)
+    assert all(folder.done(t) for t in good)
+    stamps = [folder.json_path(t).stat().st_mtime_ns for t in good]
+    records = run_suite(cfg, good, folder, progress=False)
+    assert [folder.json_path(t).stat().st_mtime_ns for t in good] == stamps
+    assert [r["scenario"] for r in records] == ["heldout_000", "heldout_001"]
+
+
+def test_process_pool_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) -> None:
+    cfg = load_config(short_cfg)
+    tasks = [Task("base", s) for s in select(cfg, ["heldout:0-1"])]
+    serial = run_suite(cfg, tasks, RunFolder(tmp_path / "a", "k"), workers=1, progress=False)
+    pooled = run_suite(cfg, tasks, RunFolder(tmp_path / "b", "k"), workers=2, progress=False)
+    for a, b in zip(serial, pooled):
+        assert a["scenario"] == b["scenario"]
+        np.testing.assert_equal(a["metrics"], b["metrics"])
