@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from afe.common import add_common, config_from, print_json
-from compare.report import REPORT_FILES, write_report
+from compare.report import REPORT_FILES, jsonable, write_report
 from compare.scenarios import FAMILIES, family, select
 from compare.suite import COSTLY, OCP, TRAJ_SCENARIOS, RunFolder, Task, available_controllers, run_key, run_suite
 from ocp.params import Config
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
     target.mkdir(parents=True, exist_ok=True)
     paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
     if args.json:
-        print_json({"meta": meta, "records": records, "files": [str(p) for p in paths]})
+        print_json({"meta": meta, "records": jsonable(records), "files": [str(p) for p in paths]})
     else:
         print((target / "report.md").read_text().split("## First fault")[0])
         print(f"wrote {len(paths)} files under {target} in {time.perf_counter() - t0:.0f} s")

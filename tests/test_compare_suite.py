@@ -108,3 +108,16 @@ def test_process_pool_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) ->
     for a, b in zip(serial, pooled):
         assert a["scenario"] == b["scenario"]
         np.testing.assert_equal(a["metrics"], b["metrics"])
+
+
+def test_dask_scheduler_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) -> None:
+    distributed = pytest.importorskip("distributed")
+    cfg = load_config(short_cfg)
+    tasks = [Task("base", s) for s in select(cfg, ["heldout:0-1"])]
+    serial = run_suite(cfg, tasks, RunFolder(tmp_path / "a", "k"), workers=1, progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        on_dask = run_suite(cfg, tasks, RunFolder(tmp_path / "b", "k"), scheduler=cluster.scheduler_address,
+                            progress=False)
+    for a, b in zip(serial, on_dask):
+        np.testing.assert_equal(a["metrics"], b["metrics"])
