@@ -172,15 +172,15 @@ def paper_claims(trajs: Trajs, cfg: Config, profile: Profile) -> list[Claim]:
     onset = slice(f1.start, f1.start + 2 * per)
     pre = slice(f1.start - per, f1.start)
 
-    def mg() -> tuple[float, float, float]:
+    def mg() -> tuple[float, float, float, float]:
         mb, mr = modulation_norm(base), modulation_norm(rpb)
-        return float(mr[onset].max()), float(mb[onset].max()), float(mb[pre].mean())
+        return float(mr[onset].max()), float(mb[onset].max()), float(mb[onset].mean()), float(mb[pre].mean())
 
     add("at the fault onset |m_g| reaches its limit with rPB, while the base's decreases "
-        "(here: first two grid periods of fault 1)",
-        lambda: f"max abs(m_g): rPB {mg()[0]:.4f}, base {mg()[1]:.4f} (limit {p.m_max:.4f}; "
-                f"base mean in the period before {mg()[2]:.4f})",
-        lambda: mg()[0] >= (1 - 1e-6) * p.m_max and mg()[1] < p.m_max, (rpb, base))
+        "(here: first two grid periods of fault 1; the base's mean there below its mean in the period before)",
+        lambda: f"max abs(m_g): rPB {mg()[0]:.4f}, base {mg()[1]:.4f} (limit {p.m_max:.4f}); base mean "
+                f"{mg()[2]:.4f} vs {mg()[3]:.4f} before",
+        lambda: mg()[0] >= (1 - 1e-6) * p.m_max and mg()[1] < p.m_max and mg()[2] < mg()[3], (rpb, base))
     return claims
 
 
