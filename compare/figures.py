@@ -167,7 +167,7 @@ def fig_cost_distribution(costs: dict[str, np.ndarray], path: Path, floor: float
     """Box plot of the cost per controller over a set of faults (log axis, floored at ``floor``)."""
     fig, ax = plt.subplots(figsize=(7, 4))
     names = list(costs)
-    data = [np.maximum(np.asarray(costs[k], dtype=float), floor) for k in names]
+    data = [np.maximum(v[np.isfinite(v)], floor) for v in (np.asarray(costs[k], dtype=float) for k in names)]
     ax.boxplot(data, showfliers=True)
     ax.set_xticks(range(1, len(names) + 1), [f"{k}\n(n={len(costs[k])})" for k in names])
     ax.set_yscale("log")

@@ -194,12 +194,13 @@ def _columns(records: list[dict[str, Any]]) -> list[str]:
 def metrics_table(records: list[dict[str, Any]]) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of ``metrics.csv``: one row per (controller, scenario), every metric a column."""
     cols = _columns(records)
-    header = ["controller", "scenario", "family", "wall_s", *cols, "bound_cost", "bound_status"]
+    bound_cols = list(dict.fromkeys(k for rec in records for k in rec.get("bound", {})))
+    header = ["controller", "scenario", "family", "wall_s", *cols, *[f"bound_{k}" for k in bound_cols]]
     rows = []
     for rec in records:
         b = rec.get("bound", {})
         rows.append([rec["controller"], rec["scenario"], rec["family"], rec["wall_s"],
-                     *[rec["metrics"].get(c, math.nan) for c in cols], b.get("cost", ""), b.get("status", "")])
+                     *[rec["metrics"].get(c, math.nan) for c in cols], *[b.get(k, "") for k in bound_cols]])
     return header, rows
 
 
@@ -239,6 +240,11 @@ def _headline(records: list[dict[str, Any]], scenario: str) -> str:
     return _md_table(["controller", *[h for _, h, _ in HEADLINE]], rows)
 
 
+def _nan(reduce: Callable[[np.ndarray], Any], x: np.ndarray) -> float:
+    """``reduce`` over the finite entries, NaN when there are none (failed or missing runs)."""
+    return float(reduce(x)) if np.isfinite(x).any() else math.nan
+
+
 def _family_summary(records: list[dict[str, Any]]) -> str:
     rows = []
     for fam in dict.fromkeys(r["family"] for r in records):
@@ -248,11 +254,11 @@ def _family_summary(records: list[dict[str, Any]]) -> str:
                 continue
             m = {k: np.array([r["metrics"].get(k, math.nan) for r in rs], dtype=float)
                  for k in ("cost", "v_dc_min", "longest_violation", "time_above_i_max", "residual_v_dc")}
-            rows.append([fam, c, len(rs), float(np.mean(m["cost"])), float(np.median(m["cost"])),
-                         float(np.max(m["cost"])), float(np.min(m["v_dc_min"])),
-                         1e3 * float(np.max(m["longest_violation"])),
-                         int(np.sum(m["longest_violation"] > 0.3)), 1e3 * float(np.max(m["time_above_i_max"])),
-                         float(np.nanmax(m["residual_v_dc"])) if np.isfinite(m["residual_v_dc"]).any() else math.nan])
+            rows.append([fam, c, len(rs), _nan(np.nanmean, m["cost"]), _nan(np.nanmedian, m["cost"]),
+                         _nan(np.nanmax, m["cost"]), _nan(np.nanmin, m["v_dc_min"]),
+                         1e3 * _nan(np.nanmax, m["longest_violation"]),
+                         int(np.sum(m["longest_violation"] > 0.3)), 1e3 * _nan(np.nanmax, m["time_above_i_max"]),
+                         _nan(np.nanmax, m["residual_v_dc"])])
     return _md_table(["family", "controller", "n", "cost mean", "cost median", "cost max", "v_dc min [V]",
                       "longest violation max [ms]", "runs > 300 ms", "> i_max max [ms]",
                       "residual v_dc at T max [V]"], rows)
@@ -285,12 +291,20 @@ def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
 
 def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """``cost(controller) / cost(OCP bound)`` per scenario where the bound exists, by controller."""
-    bound = {r["scenario"]: r["metrics"]["cost"] for r in _by(records, controller="ocp")}
+    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller="ocp")}
     out: dict[str, dict[str, float]] = {}
     for r in records:
-        if r["controller"] != "ocp" and r["scenario"] in bound and bound[r["scenario"]] > 0:
-            out.setdefault(r["controller"], {})[r["scenario"]] = r["metrics"]["cost"] / bound[r["scenario"]]
+        if r["controller"] != "ocp" and bound.get(r["scenario"], math.nan) > 0:
+            out.setdefault(r["controller"], {})[r["scenario"]] = r["metrics"].get("cost", math.nan) / bound[r["scenario"]]
     return out
+
+
+def _ratio_table(records: list[dict[str, Any]], ratios: dict[str, dict[str, float]]) -> str:
+    scen = sorted({s for r in ratios.values() for s in r})
+    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller="ocp")}
+    rows = [["OCP bound (cost)", *[bound[s] for s in scen]]]
+    rows += [[f"{c} / bound", *[r.get(s, math.nan) for s in scen]] for c, r in ratios.items()]
+    return _md_table(["", *scen], rows)
 
 
 def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config, test: Profile,
@@ -327,7 +341,7 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
     if len(trajs.get("test_first", {})) > 1:
         figs.append(("every controller and the OCP bound, first fault of the test profile",
                      figures.fig_bound_traces(trajs["test_first"], cfg, figdir / "bound_traces.png")))
-    held = {c: np.array([r["metrics"]["cost"] for r in _by(records, family="heldout", controller=c)])
+    held = {c: np.array([r["metrics"].get("cost", math.nan) for r in _by(records, family="heldout", controller=c)])
             for c in _controllers(records)}
     held = {c: v for c, v in held.items() if len(v)}
     if held:
@@ -371,9 +385,9 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
            _step_times(records, cfg.drive.h), ""]
     if ratios:
         md += ["## Cost over the OCP bound\n",
-               _md_table(["controller", *sorted({s for r in ratios.values() for s in r})],
-                         [[c, *[r.get(s, math.nan) for s in sorted({s for r in ratios.values() for s in r})]]
-                          for c, r in ratios.items()]), ""]
+               "The bound is the cost of the optimal offset `u` (the input rPB acts on) replayed on the exact "
+               "closed loop. Where it is near zero the ratios are large whatever the controller; the costs "
+               "themselves are in the tables above and in `metrics.csv`.\n", _ratio_table(records, ratios), ""]
     md += ["## Figures\n"]
     md += [f"### {cap}\n\n![{cap}]({p.relative_to(out).as_posix()})\n" for cap, p in figs]
     md += ["## Scenarios\n", _md_table(["family", "scenarios", "example"], meta.get("scenarios", [])), "",

@@ -31,9 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from afe.controllers import CONTROLLERS, get_runner, run_base
-from ocp.closed_loop import simulate
 from ocp.params import Config, config_hash
-from ocp.scenarios import disturbance
 from ocp.steady_state import operating_point
 
 from .metrics import scenario_metrics
@@ -189,24 +187,32 @@ def run_task(cfg: Config, task: Task) -> tuple[dict[str, Any], dict[str, np.ndar
 
 
 def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
-                 progress: bool) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray]]]:
-    """The OCP bound of each scenario (cached by :mod:`ocp.bounds`), replayed on the exact closed loop."""
+                 progress: bool) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
+    """The OCP bound of each scenario from :func:`ocp.bounds.bound_profiles` (cached, computed when missing).
+
+    The metrics are those of the optimal ``u`` replayed on the exact closed loop
+    (its cost is the bound); a failed solve is flagged in ``bound.success`` and
+    one without a trajectory has no metrics.
+    """
     if not tasks:
         return
     bounds = importlib.import_module("ocp.bounds")
     if any(t.scenario.plant for t in tasks):
         raise ValueError("the OCP bound is computed on the model; drop mismatch scenarios from its selection")
-    t0 = time.perf_counter()
     sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers,
                                  scheduler=scheduler, progress=progress)
-    wall = (time.perf_counter() - t0) / len(tasks)
     for task, sol in zip(tasks, sols):
-        eta0, base = _base_trajectory(cfg, task.scenario)
-        traj = simulate(cfg, eta0, disturbance(task.scenario.profile, cfg.drive), np.asarray(sol["u"]))
-        metrics = scenario_metrics(traj, cfg, task.scenario.fault, base, task.scenario.settled_after)
-        extra = {k: sol[k] for k in ("cost", "status") if k in sol}
-        yield task, _record(task, metrics, wall, bound={k: (float(v) if k == "cost" else str(v))
-                                                         for k, v in extra.items()}), traj
+        # the solver's own figures (status, NLP cost, smoothing gap, ...) next to the replay's metrics
+        extra = {k: v for k, v in sol.items() if isinstance(v, (bool, int, float, str)) and k != "trajectory"}
+        traj = None
+        metrics: dict[str, float] = {}
+        if sol.get("trajectory"):
+            full = bounds.load_trajectory(sol)
+            traj = {k: full[k] for k in ("eta", "u", "d", "signals")}
+            _, base = _base_trajectory(cfg, task.scenario)
+            metrics = scenario_metrics(traj, cfg, task.scenario.fault, base, task.scenario.settled_after)
+        record = _record(task, metrics, float(sol.get("solve_time", math.nan)), bound=extra)
+        yield task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None
 
 
 def _executor_results(cfg: Config, tasks: list[Task], workers: int,

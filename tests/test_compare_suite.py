@@ -121,3 +121,21 @@ def test_dask_scheduler_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) 
                             progress=False)
     for a, b in zip(serial, on_dask):
         np.testing.assert_equal(a["metrics"], b["metrics"])
+
+
+def test_ocp_bound_in_the_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    if available_controllers()["ocp"] != "ok":
+        pytest.skip("ocp.bounds is not available yet")
+    monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))   # bounds are cached there
+    cfg_path = tmp_path / "tiny.toml"
+    cfg_path.write_text("[scenarios]\nfault_start = 40\nfault_length = 120\nfault_jitter = 10\nhorizon = 240\n")
+    out = tmp_path / "rep"
+    assert main(["compare", "--config", str(cfg_path), "--controllers", "base,ocp", "--scenarios", "heldout:0-1",
+                 "--costly-scenarios", "heldout:0-1", "--workers", "1", "--out", str(out), "--no-progress"]) == 0
+    rows = {(r["controller"], r["scenario"]): r for r in _csv(out / "metrics.csv")}
+    for s in ("heldout_000", "heldout_001"):
+        ocp, base = rows[("ocp", s)], rows[("base", s)]
+        assert ocp["bound_success"] == "True"
+        assert float(ocp["cost"]) == pytest.approx(float(ocp["bound_replay_cost"]))
+        assert float(ocp["cost"]) <= float(base["cost"])
+    assert "## Cost over the OCP bound" in (out / "report.md").read_text()
