@@ -302,7 +302,8 @@ def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 def _ratio_table(records: list[dict[str, Any]], ratios: dict[str, dict[str, float]]) -> str:
     scen = sorted({s for r in ratios.values() for s in r})
     bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller="ocp")}
-    rows = [["OCP bound (cost)", *[bound[s] for s in scen]]]
+    status = {r["scenario"]: r.get("bound", {}).get("status", "-") for r in _by(records, controller="ocp")}
+    rows = [["OCP bound (cost)", *[bound[s] for s in scen]], ["Ipopt status", *[status[s] for s in scen]]]
     rows += [[f"{c} / bound", *[r.get(s, math.nan) for s in scen]] for c, r in ratios.items()]
     return _md_table(["", *scen], rows)
 

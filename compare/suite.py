@@ -8,9 +8,10 @@ hashes the configuration and the code the results depend on (``ocp/``,
 itself), so a stopped suite resumes where it stopped and a changed model
 never reuses stale results. Nothing in a run folder is ever overwritten.
 
-The offline OCP bound is not a controller of the registry: its open-loop
-``u`` comes from the cache of :mod:`ocp.bounds` (computed when missing) and is
-replayed on the exact closed loop here.
+The offline OCP bound is not a controller of the registry: its optimal
+offset ``u``, replayed on the exact closed loop, comes from the cache of
+:mod:`ocp.bounds` (computed there when missing, with the same workers or
+scheduler).
 """
 
 from __future__ import annotations
@@ -254,7 +255,8 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     """
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
-    closed = [t for t in todo if t.controller != OCP]
+    # the costly runs first, so that the cheap ones fill the workers while they finish
+    closed = sorted((t for t in todo if t.controller != OCP), key=lambda t: t.controller not in COSTLY)
     by_stem = {t.stem: t for t in todo}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
         for record, traj in _executor_results(cfg, closed, workers, scheduler):
