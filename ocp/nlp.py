@@ -1,44 +1,64 @@
 """The offline optimal-control problem of one fault, as one Ipopt NLP built once per horizon.
 
-Formulation (multiple shooting over the rPB input ``u``)
---------------------------------------------------------
-Decision variables, interleaved per step so that the KKT matrix is banded::
+The OCP of the issue: minimise the spec loss over the rPB offsets ``u_0..u_{T-1}``
+subject to the closed loop of the spec, from ``eta_0`` under a known disturbance
+``d_0..d_{T-1}``. Both formulations below are multiple shooting, take ``eta_0``
+and ``d`` as NLP *parameters* (one solver per horizon serves every fault), run
+Ipopt with the exact Hessian (CasADi AD of the expanded SX graph) and its default
+linear solver (MUMPS in the PyPI wheel), start from the base-controller rollout,
+and interleave the variables per step so that the KKT matrix is banded.
 
-    w_t = [u_t (2), z_{t+1} (10), s_{t+1} (3)],   t = 0..T-1
+Barriers (both formulations)
+----------------------------
+``b(x) = relu(x - hi)^2 + relu(lo - x)^2`` becomes slacks ``s >= 0`` with
+``v + s_lo >= 1 - band``, ``v - s_hi <= 1 + band``, ``|i|/i_max - s_i <= 1`` and
+cost ``alpha (s^2)``: exact and smooth (at the optimum ``s = relu(.)``).
+Interior-point slacks end slightly above ``relu(.)``, so the reported NLP cost
+is :func:`exact_cost` of the NLP's state trajectory, not Ipopt's objective.
 
-``z = eta / scale`` is the closed-loop state in per unit (:func:`state_scale`),
-``s = [s_lo, s_hi, s_i]`` are slacks of the barriers. Parameters: the initial
-state ``eta_0`` and the disturbance sequence ``d_0..d_{T-1}``, so one solver
-serves every fault of a horizon. The problem is::
+``formulation = "plant"`` (default): exact, in the modulation vector
+-------------------------------------------------------------------
+Three facts of the spec's closed loop make the OCP over an *unrestricted* ``u``
+(the paper: "the interconnection between the rPB output and the base system is
+unrestricted") equivalent to a small smooth NLP:
 
-    min  (1/T) sum_{t=1..T} alpha_nom (v_t - 1)^2 + alpha_v (s_lo,t^2 + s_hi,t^2) + alpha_i s_i,t^2
-    s.t. z_{t+1} = F_s(eta_t, u_t, d_t) / scale                  (exact Euler closed loop, smoothed)
-         v_t + s_lo,t >= 1 - band,  v_t - s_hi,t <= 1 + band,  |i_t|/i_max - s_i,t <= 1
-         s >= 0,  |u_t components| <= ocp.u_max
+1. ``u`` acts only through ``m_g = sat(m_b + u)``, and ``u -> m_g`` maps onto the
+   whole disk ``|m_g| <= m_max`` (``u = m - m_b`` reaches any ``m`` in it);
+2. the controller states influence the plant only through ``m_b``, which ``u``
+   cancels, so the plant sees ``m_g`` alone;
+3. the shaft loop (``w``, ``xi_w``, ``tau_m``) does not depend on ``u`` (``tau_m``
+   is a function of ``w``, ``xi_w`` and ``|v_g|``), so ``w_t`` and ``tau_m,t`` are
+   those of the base rollout.
 
-with ``v_t = v_dc,t / v_ref``. The slacks make the squared-ReLU barriers of the
-spec exact and smooth: at the optimum ``s = relu(.)``, so the NLP cost is the
-spec loss of the NLP's own state trajectory, with no approximation.
+So the NLP is over ``m_t`` and the electrical states ``x = [v_dc, i_a, i_b]``::
 
-Smoothing of the dynamics
--------------------------
-``F_s`` is :func:`ocp.closed_loop.step` itself, evaluated with an
-:class:`~ocp.backends.Ops` whose ``fmin``/``fmax`` are smooth (:func:`smooth_ops`);
-the equations are not written a second time. Every clamp, torque limit and
-norm saturation of the cascade is built from ``fmin``/``fmax``, so all become
-C-infinity. The approximation is relative (scale-free), which matters because
-the clamped quantities range from 0.7 (modulation) to 4.7e4 (torque)::
+    w_t = [m_t (2), x_{t+1} / scale (3), s_{t+1} (3)]
+    x_{t+1} = plant_step(w_t^base, x_t, tau_m,t^base, m_t, d_t)     (ocp.plant, exact)
+    |m_t|^2 <= m_max^2
 
-    max_s(a, b) = (a + b + sqrt((a - b)^2 + s^2 (a^2 + b^2))) / 2
+with no clamp and no approximation (the plant is bilinear). The optimal ``u`` is
+then ``u_t = m_t - m_b,t`` with ``m_b`` of the controller run along the optimal
+state trajectory (:func:`_controller_along`); replaying it on the closed loop
+reproduces the trajectory (the PI cascade corrects the round-off that an
+open-loop replay of ``m`` would amplify: the DC link with a constant-power load
+is open-loop unstable). ``ocp.u_max`` and ``ocp.smoothing`` are not used.
 
-with ``s = ocp.smoothing``. It over-estimates ``max`` by at most ``s/(2 sqrt 2)``
-of ``max(|a|, |b|)`` at the kink and by ``~s^2 max(|a|,|b|)^2 / (4 |a - b|)`` away
-from it (1e-8 relative at the operating point for ``s = 1e-4``). The optimal
-``u`` is then replayed on the exact model (:func:`ocp.closed_loop.simulate`)
-and both costs are reported: the difference is the *smoothing gap*.
+``formulation = "closed_loop"``: smoothed closed loop in ``u``, with ``|u| <= u_max``
+----------------------------------------------------------------------------------
+The closed loop itself, ``z_{t+1} = F_s(eta_t, u_t, d_t) / scale`` over all ten
+states, ``|u_t components| <= ocp.u_max``. ``F_s`` is :func:`ocp.closed_loop.step`
+evaluated with an :class:`~ocp.backends.Ops` whose ``fmin``/``fmax`` are smooth
+(:func:`smooth_ops`): the equations are not written twice. The smoothing is
+relative (the clamped quantities range from 0.7 to 4.7e4)::
 
-Ipopt runs with the exact Hessian (CasADi AD of the expanded SX graph) and its
-default linear solver (MUMPS in the PyPI wheel).
+    max_s(a, b) = (a + b + sqrt((a - b)^2 + s^2 (a^2 + b^2))) / 2,   s = ocp.smoothing
+
+which over-estimates ``max`` by at most ``s/(2 sqrt 2) max(|a|,|b|)`` at the kink
+and ``~s^2 max(|a|,|b|)^2 / (4 |a - b|)`` away from it. The saturation region is
+excluded by ``|m_b + u| <= m_max`` (no reachable ``m_g`` is lost, fact 1, while
+the box on ``u`` is representable); without it Ipopt wanders on the flat
+saturated region (250+ iterations on 400 steps, 50-100 with it). Replaying on
+the exact model gives the *smoothing gap*. It is 10-30x slower than ``plant``.
 """
 
 from __future__ import annotations
@@ -52,18 +72,20 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from .backends import NUMPY, Ops
-from .closed_loop import simulate, step
+from .backends import CASADI, NUMPY, Ops
+from .closed_loop import SIGNALS, simulate, step
 from .loss import stage_loss
 from .params import Config
+from .plant import plant_step
 
-__all__ = ["smooth_ops", "state_scale", "exact_cost", "OcpNlp", "OcpSolution", "build_nlp", "NU", "NX", "NS", "NW"]
+__all__ = ["smooth_ops", "state_scale", "exact_cost", "OcpSolution", "PlantNlp", "ClosedLoopNlp", "build_nlp"]
 
-NU, NX, NS = 2, 10, 3
-#: variables per shooting interval: u_t, z_{t+1}, s_{t+1}
-NW = NU + NX + NS
-#: constraints per interval: dynamics (10), v_dc low, v_dc high, |i_g|
-NG = NX + 3
+NX = 10
+_INF = math.inf
+_K_TAU = SIGNALS.index("tau_m")
+_K_M = SIGNALS.index("m_a")
+_K_MB = SIGNALS.index("mb_a")
+_K_MRAW = SIGNALS.index("m_norm_raw")
 
 
 def smooth_ops(smoothing: float) -> Ops:
@@ -85,30 +107,39 @@ def smooth_ops(smoothing: float) -> Ops:
 
 
 def state_scale(cfg: Config) -> np.ndarray:
-    """(10,) per-unit scale of each state: the NLP works on ``eta / scale`` (Ipopt scales poorly otherwise)."""
+    """(10,) per-unit scale of each state of ``eta`` (Ipopt scales poorly on SI values)."""
     p, c = cfg.drive, cfg.controller
-    xi_w = p.tau_max / c.K_Iw
-    return np.array([p.w_ref, p.v_ref, p.i_max, p.i_max, xi_w, p.i_max, c.xi_i_max, c.xi_i_max,
+    return np.array([p.w_ref, p.v_ref, p.i_max, p.i_max, p.tau_max / c.K_Iw, p.i_max, c.xi_i_max, c.xi_i_max,
                      p.band * p.v_ref, p.i_max])
 
 
-def _interval_function(cfg: Config) -> ca.Function:
-    """``interval(z_prev[10], w[15], d[3]) -> (g[13], l)``: one shooting interval, smoothed, per unit."""
-    p, wt = cfg.drive, cfg.loss
-    sc = ca.DM(state_scale(cfg))
-    z_prev = ca.SX.sym("z_prev", NX)
-    w = ca.SX.sym("w", NW)
-    d = ca.SX.sym("d", 3)
-    u, z_next, s = w[:NU], w[NU:NU + NX], w[NU + NX:]
-    eta = z_prev * sc
-    nxt, _ = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg,
-                  smooth_ops(cfg.ocp.smoothing))
-    g_dyn = (ca.vertcat(*nxt) - z_next * sc) / sc
-    v = z_next[1] * sc[1] / p.v_ref
-    i_pu = ca.sqrt(z_next[2] ** 2 + z_next[3] ** 2) * sc[2] / p.i_max
-    g = ca.vertcat(g_dyn, v + s[0], v - s[1], i_pu - s[2])
+def exact_cost(eta: np.ndarray, cfg: Config) -> float:
+    """Spec loss (mean over steps 1..T, exact barriers) of a state trajectory ``eta`` (T+1, 10)."""
+    return float(np.mean(stage_loss(eta[1:, 1], np.hypot(eta[1:, 2], eta[1:, 3]), cfg, NUMPY)))
+
+
+def _slacks(v: Any, i_pu: Any, band: float) -> np.ndarray:
+    """(T, 3) optimal slacks ``relu`` of the barriers, for initial guesses."""
+    return np.column_stack([np.maximum(1.0 - band - v, 0.0), np.maximum(v - 1.0 - band, 0.0),
+                            np.maximum(i_pu - 1.0, 0.0)])
+
+
+def _barrier_rows(v: Any, i_pu: Any, s: Any, cfg: Config) -> tuple[Any, Any]:
+    """Barrier constraints ``[v + s_lo, v - s_hi, i - s_i]`` and the stage cost with slacks."""
+    wt = cfg.loss
+    g = ca.vertcat(v + s[0], v - s[1], i_pu - s[2])
     loss = wt.alpha_nom * (v - 1.0) ** 2 + wt.alpha_v * (s[0] ** 2 + s[1] ** 2) + wt.alpha_i * s[2] ** 2
-    return ca.Function("interval", [z_prev, w, d], [g, loss])
+    return g, loss
+
+
+def _ipopt_options(cfg: Config, max_iter: int | None, warm_start: bool) -> dict[str, Any]:
+    o = cfg.ocp
+    ipopt = {"print_level": 0, "sb": "yes", "tol": o.tol, "mu_strategy": "adaptive",
+             "max_iter": max_iter if max_iter is not None else o.max_iter}
+    if warm_start:
+        ipopt.update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
+                      "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6})
+    return {"expand": True, "print_time": False, "ipopt": ipopt}
 
 
 @dataclass
@@ -118,11 +149,10 @@ class OcpSolution:
     Attributes
     ----------
     u : (T, 2) optimal offset
-    eta : (T+1, 10) the NLP's state trajectory (smoothed model)
-    cost : NLP objective (spec loss of ``eta``)
-    status : Ipopt ``return_status``
-    success : Ipopt ``success``
-    iterations : Ipopt iteration count
+    eta : (T+1, 10) the NLP's closed-loop state trajectory
+    cost : :func:`exact_cost` of ``eta`` (the NLP's own loss)
+    objective : Ipopt's objective (slacks included; a sum over steps for ``plant``)
+    status, success, iterations : Ipopt ``return_status``, ``success``, ``iter_count``
     solve_time : wall time of the solver call, s
     x, lam_x, lam_g : primal and dual vectors, for warm starts
     """
@@ -130,6 +160,7 @@ class OcpSolution:
     u: np.ndarray
     eta: np.ndarray
     cost: float
+    objective: float
     status: str
     success: bool
     iterations: int
@@ -140,111 +171,218 @@ class OcpSolution:
 
 
 @dataclass(frozen=True)
-class OcpNlp:
-    """The NLP of a horizon of ``steps``; parameters ``[eta_0 (10), d (3 T, step-major)]``.
+class _Solver:
+    """An Ipopt solver with its bounds; :meth:`call` runs it and collects the stats."""
 
-    Build with :func:`build_nlp` (cached per configuration, horizon and options).
-    """
-
-    cfg: Config
-    steps: int
     solver: ca.Function
     lbx: np.ndarray
     ubx: np.ndarray
     lbg: np.ndarray
     ubg: np.ndarray
+
+    def call(self, x0: np.ndarray, p: np.ndarray, lam_x0: np.ndarray | None = None,
+             lam_g0: np.ndarray | None = None) -> tuple[dict[str, Any], dict[str, Any], float]:
+        args: dict[str, Any] = dict(x0=np.clip(x0, self.lbx, self.ubx), p=p, lbx=self.lbx, ubx=self.ubx,
+                                    lbg=self.lbg, ubg=self.ubg)
+        if lam_x0 is not None:
+            args.update(lam_x0=lam_x0, lam_g0=lam_g0)
+        t0 = time.perf_counter()
+        sol = self.solver(**args)
+        return sol, self.solver.stats(), time.perf_counter() - t0
+
+
+def _solution(sol: dict[str, Any], stats: dict[str, Any], elapsed: float, u: np.ndarray, eta: np.ndarray,
+              cfg: Config) -> OcpSolution:
+    return OcpSolution(u=u, eta=eta, cost=exact_cost(eta, cfg), objective=float(sol["f"]),
+                       status=str(stats["return_status"]), success=bool(stats["success"]),
+                       iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
+                       x=np.asarray(sol["x"]).ravel(), lam_x=np.asarray(sol["lam_x"]).ravel(),
+                       lam_g=np.asarray(sol["lam_g"]).ravel())
+
+
+def _check_inputs(eta0: np.ndarray, d: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    eta0 = np.asarray(eta0, dtype=float).reshape(NX)
+    d = np.asarray(d, dtype=float)
+    if d.shape != (steps, 3):
+        raise ValueError(f"d must have shape ({steps}, 3), got {d.shape}")
+    return eta0, d
+
+
+# ----------------------------------------------------------------------------- plant formulation
+
+#: plant NLP: variables per step [m (2), x/scale (3), s (3)], parameters per step [w, tau_m, tau_l, v_a, v_b]
+_PW, _PQ = 8, 5
+
+
+@lru_cache(maxsize=16)
+def _controller_along(cfg: Config, steps: int) -> ca.Function:
+    """``along(eta0, plant[4, T], m[2, T], d[3, T]) -> (eta[10, T], u[2, T])``: the cascade along a plant trajectory.
+
+    At each step the controller runs on the given plant states ``[w, v_dc, i_a, i_b]``
+    and ``u_t = m_t - m_b,t``; ``eta`` holds the states at steps 1..T.
+    """
+    eta = ca.SX.sym("eta", NX)
+    plant_next = ca.SX.sym("plant_next", 4)
+    m = ca.SX.sym("m", 2)
+    d = ca.SX.sym("d", 3)
+    e, dd = [eta[i] for i in range(NX)], [d[0], d[1], d[2]]
+    _, sig = step(e, [0.0, 0.0], dd, cfg, CASADI)
+    u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])
+    nxt, _ = step(e, [u[0], u[1]], dd, cfg, CASADI)
+    eta_next = ca.vertcat(plant_next, *nxt[4:])
+    f = ca.Function("forced", [eta, plant_next, m, d], [eta_next, u])
+    return f.mapaccum("along", steps, [0], [0])
+
+
+@dataclass(frozen=True)
+class PlantNlp:
+    """Exact NLP in ``m_g`` of a ``steps``-long horizon (see the module docstring)."""
+
+    cfg: Config
+    steps: int
+    ipopt: _Solver
+    build_time: float
+
+    def parameters(self, x0: np.ndarray, w: np.ndarray, tau_m: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """NLP parameters from the electrical state ``x0 = [v_dc, i_a, i_b]``, shaft ``w``, ``tau_m`` (T,), ``d`` (T, 3)."""
+        return np.concatenate([np.asarray(x0) / self._scale(), np.column_stack([w, tau_m, d]).ravel()])
+
+    def pack(self, m: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Primal vector from ``m`` (T, 2) and electrical states ``x`` (T, 3) at steps 1..T."""
+        p = self.cfg.drive
+        s = _slacks(x[:, 0] / p.v_ref, np.hypot(x[:, 1], x[:, 2]) / p.i_max, p.band)
+        return np.hstack([m, x / self._scale(), s]).ravel()
+
+    def unpack(self, xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``m`` (T, 2) and electrical states (T, 3) at steps 1..T from a primal vector."""
+        w = np.asarray(xv, dtype=float).reshape(self.steps, _PW)
+        return w[:, :2].copy(), w[:, 2:5] * self._scale()
+
+    def _scale(self) -> np.ndarray:
+        p = self.cfg.drive
+        return np.array([p.v_ref, p.i_max, p.i_max])
+
+    def solve(self, eta0: np.ndarray, d: np.ndarray) -> OcpSolution:
+        """Bound from ``eta0`` (10,) under ``d`` (T, 3), starting from the base rollout; failures are in ``status``."""
+        eta0, d = _check_inputs(eta0, d, self.steps)
+        base = simulate(self.cfg, eta0, d)
+        w, tau_m = base["eta"][:-1, 0], base["signals"][:, _K_TAU]
+        x0 = self.pack(base["signals"][:, _K_M:_K_M + 2], base["eta"][1:, 1:4])
+        sol, stats, elapsed = self.ipopt.call(x0, self.parameters(eta0[1:4], w, tau_m, d))
+        m, x = self.unpack(np.asarray(sol["x"]).ravel())
+        plant = np.column_stack([base["eta"][1:, 0], x])
+        eta, u = _controller_along(self.cfg, self.steps)(eta0, plant.T, m.T, d.T)
+        eta = np.vstack([eta0, np.asarray(eta).T])
+        return _solution(sol, stats, elapsed, np.asarray(u).T, eta, self.cfg)
+
+
+def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool) -> PlantNlp:
+    t0 = time.perf_counter()
+    p = cfg.drive
+    scale = ca.DM([p.v_ref, p.i_max, p.i_max])
+    x = ca.SX.sym("x", 3)
+    w = ca.SX.sym("w", _PW)
+    q = ca.SX.sym("q", _PQ)
+    m, xn, s = w[:2], w[2:5], w[5:]
+    xs = x * scale
+    _, v_next, ia_next, ib_next = plant_step(q[0], xs[0], xs[1], xs[2], q[1], m[0], m[1], q[2], q[3], q[4], p)
+    g_dyn = (ca.vertcat(v_next, ia_next, ib_next) - xn * scale) / scale
+    g_bar, loss = _barrier_rows(xn[0], ca.sqrt(xn[1] ** 2 + xn[2] ** 2), s, cfg)
+    g = ca.vertcat(g_dyn, g_bar, (m[0] ** 2 + m[1] ** 2) / p.m_max ** 2)
+    interval = ca.Function("interval", [x, w, q], [g, loss]).map(steps)
+    xv = ca.MX.sym("x", _PW, steps)
+    par = ca.MX.sym("p", 3 + _PQ * steps)
+    x_prev = ca.horzcat(par[:3], xv[2:5, :steps - 1]) if steps > 1 else par[:3]
+    gg, ll = interval(x_prev, xv, ca.reshape(par[3:], _PQ, steps))
+    # a sum, not a mean: the slacks' complementarity then ends near 1e-7 instead of 1e-4
+    nlp = {"x": ca.vec(xv), "p": par, "f": ca.sum2(ll), "g": ca.vec(gg)}
+    solver = ca.nlpsol("ocp_plant", "ipopt", nlp, _ipopt_options(cfg, max_iter, warm_start))
+    lbw = [-_INF] * 5 + [0.0] * 3
+    lbg = [0.0] * 3 + [1.0 - p.band, -_INF, -_INF, -_INF]
+    ubg = [0.0] * 3 + [_INF, 1.0 + p.band, 1.0, 1.0]
+    ipopt = _Solver(solver, np.tile(lbw, steps), np.full(_PW * steps, _INF), np.tile(lbg, steps),
+                    np.tile(ubg, steps))
+    return PlantNlp(cfg, steps, ipopt, time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- closed-loop formulation
+
+#: closed-loop NLP: variables per step [u (2), z (10), s (3)]
+_CW = 2 + NX + 3
+
+
+@dataclass(frozen=True)
+class ClosedLoopNlp:
+    """Smoothed closed-loop NLP in ``u`` of a ``steps``-long horizon; parameters ``[eta_0, d (step-major)]``."""
+
+    cfg: Config
+    steps: int
+    ipopt: _Solver
     build_time: float
 
     def pack(self, u: np.ndarray, eta: np.ndarray) -> np.ndarray:
-        """Primal vector from ``u`` (T, 2) and ``eta`` (T+1, 10); slacks are set to their optimal values."""
+        """Primal vector from ``u`` (T, 2) and ``eta`` (T+1, 10); slacks at their optimal values."""
         p = self.cfg.drive
-        v = eta[1:, 1] / p.v_ref
-        i_pu = np.hypot(eta[1:, 2], eta[1:, 3]) / p.i_max
-        s = np.column_stack([np.maximum(1.0 - p.band - v, 0.0), np.maximum(v - 1.0 - p.band, 0.0),
-                             np.maximum(i_pu - 1.0, 0.0)])
-        w = np.hstack([u, eta[1:] / state_scale(self.cfg), s])
-        return np.clip(w.ravel(), self.lbx, self.ubx)
+        s = _slacks(eta[1:, 1] / p.v_ref, np.hypot(eta[1:, 2], eta[1:, 3]) / p.i_max, p.band)
+        return np.hstack([u, eta[1:] / state_scale(self.cfg), s]).ravel()
 
-    def unpack(self, x: np.ndarray, eta0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``u`` (T, 2) and ``eta`` (T+1, 10) from a primal vector."""
-        w = np.asarray(x, dtype=float).reshape(self.steps, NW)
-        eta = np.vstack([eta0, w[:, NU:NU + NX] * state_scale(self.cfg)])
-        return w[:, :NU].copy(), eta
-
-    def solve(self, eta0: np.ndarray, d: np.ndarray, x0: np.ndarray | None = None,
-              lam_x0: np.ndarray | None = None, lam_g0: np.ndarray | None = None) -> OcpSolution:
-        """Solve from ``eta0`` (10,) under ``d`` (T, 3).
-
-        The initial guess is ``x0`` or, when None, the exact rollout of the base
-        controller (``u = 0``). Solver failures are returned in ``status``; nothing is raised for them.
-        """
-        eta0 = np.asarray(eta0, dtype=float).reshape(NX)
-        d = np.asarray(d, dtype=float)
-        if d.shape != (self.steps, 3):
-            raise ValueError(f"d must have shape ({self.steps}, 3), got {d.shape}")
-        if x0 is None:
-            base = simulate(self.cfg, eta0, d, with_signals=False)
-            x0 = self.pack(base["u"], base["eta"])
-        args: dict[str, Any] = dict(x0=x0, p=np.concatenate([eta0, d.ravel()]), lbx=self.lbx, ubx=self.ubx,
-                                    lbg=self.lbg, ubg=self.ubg)
-        if lam_x0 is not None:
-            args["lam_x0"] = lam_x0
-        if lam_g0 is not None:
-            args["lam_g0"] = lam_g0
-        t0 = time.perf_counter()
-        sol = self.solver(**args)
-        elapsed = time.perf_counter() - t0
-        stats = self.solver.stats()
-        x = np.asarray(sol["x"]).ravel()
-        u, eta = self.unpack(x, eta0)
-        return OcpSolution(u=u, eta=eta, cost=float(sol["f"]), status=str(stats["return_status"]),
-                           success=bool(stats["success"]), iterations=int(stats.get("iter_count", -1)),
-                           solve_time=elapsed, x=x, lam_x=np.asarray(sol["lam_x"]).ravel(),
-                           lam_g=np.asarray(sol["lam_g"]).ravel())
+    def solve(self, eta0: np.ndarray, d: np.ndarray) -> OcpSolution:
+        """Bound from ``eta0`` (10,) under ``d`` (T, 3), starting from the base rollout; failures are in ``status``."""
+        eta0, d = _check_inputs(eta0, d, self.steps)
+        base = simulate(self.cfg, eta0, d, with_signals=False)
+        sol, stats, elapsed = self.ipopt.call(self.pack(base["u"], base["eta"]),
+                                              np.concatenate([eta0, d.ravel()]))
+        w = np.asarray(sol["x"]).reshape(self.steps, _CW)
+        eta = np.vstack([eta0, w[:, 2:2 + NX] * state_scale(self.cfg)])
+        return _solution(sol, stats, elapsed, w[:, :2].copy(), eta, self.cfg)
 
 
-def exact_cost(eta: np.ndarray, cfg: Config) -> float:
-    """Spec loss (mean over steps 1..T) of a state trajectory ``eta`` (T+1, 10), exact barriers."""
-    return float(np.mean(stage_loss(eta[1:, 1], np.hypot(eta[1:, 2], eta[1:, 3]), cfg, NUMPY)))
+def _build_closed_loop(cfg: Config, steps: int, max_iter: int | None, warm_start: bool) -> ClosedLoopNlp:
+    t0 = time.perf_counter()
+    p = cfg.drive
+    sc = ca.DM(state_scale(cfg))
+    z_prev = ca.SX.sym("z_prev", NX)
+    w = ca.SX.sym("w", _CW)
+    d = ca.SX.sym("d", 3)
+    u, z_next, s = w[:2], w[2:2 + NX], w[2 + NX:]
+    eta = z_prev * sc
+    nxt, sig = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg,
+                    smooth_ops(cfg.ocp.smoothing))
+    g_dyn = (ca.vertcat(*nxt) - z_next * sc) / sc
+    v = z_next[1] * sc[1] / p.v_ref
+    i_pu = ca.sqrt(z_next[2] ** 2 + z_next[3] ** 2) * sc[2] / p.i_max
+    g_bar, loss = _barrier_rows(v, i_pu, s, cfg)
+    g = ca.vertcat(g_dyn, g_bar, sig[_K_MRAW] / p.m_max)
+    interval = ca.Function("interval", [z_prev, w, d], [g, loss]).map(steps)
+    xv = ca.MX.sym("x", _CW, steps)
+    par = ca.MX.sym("p", NX + 3 * steps)
+    z0 = par[:NX] / sc
+    zp = ca.horzcat(z0, xv[2:2 + NX, :steps - 1]) if steps > 1 else z0
+    gg, ll = interval(zp, xv, ca.reshape(par[NX:], 3, steps))
+    nlp = {"x": ca.vec(xv), "p": par, "f": ca.sum2(ll) / steps, "g": ca.vec(gg)}
+    solver = ca.nlpsol("ocp_closed_loop", "ipopt", nlp, _ipopt_options(cfg, max_iter, warm_start))
+    o = cfg.ocp
+    lbw = [-o.u_max] * 2 + [-_INF] * NX + [0.0] * 3
+    ubw = [o.u_max] * 2 + [_INF] * (NX + 3)
+    lbg = [0.0] * NX + [1.0 - p.band, -_INF, -_INF, -_INF]
+    ubg = [0.0] * NX + [_INF, 1.0 + p.band, 1.0, 1.0]
+    ipopt = _Solver(solver, np.tile(lbw, steps), np.tile(ubw, steps), np.tile(lbg, steps), np.tile(ubg, steps))
+    return ClosedLoopNlp(cfg, steps, ipopt, time.perf_counter() - t0)
 
 
 @lru_cache(maxsize=8)
-def build_nlp(cfg: Config, steps: int, max_iter: int | None = None, warm_start: bool = False) -> OcpNlp:
-    """Build (once per process and arguments) the Ipopt NLP of a ``steps``-long horizon.
+def build_nlp(cfg: Config, steps: int, max_iter: int | None = None,
+              warm_start: bool = False) -> PlantNlp | ClosedLoopNlp:
+    """Build (once per process and arguments) the NLP of ``cfg.ocp.formulation`` for a ``steps``-long horizon.
 
     Parameters
     ----------
-    cfg : model, loss and ``cfg.ocp`` solver settings (``max_iter``, ``tol``, ``smoothing``, ``u_max``)
+    cfg : model, loss and ``cfg.ocp`` solver settings
     steps : horizon T >= 1
-    max_iter : overrides ``cfg.ocp.max_iter`` (the MPC uses its own limit)
+    max_iter : overrides ``cfg.ocp.max_iter`` (the MPC uses ``cfg.mpc.max_iter``)
     warm_start : tell Ipopt to start from the given primal-dual point (MPC)
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps = {steps!r} is invalid: must be an integer >= 1")
-    t0 = time.perf_counter()
-    o = cfg.ocp
-    interval = _interval_function(cfg).map(steps)
-    x = ca.MX.sym("x", NW, steps)
-    par = ca.MX.sym("p", NX + 3 * steps)
-    eta0 = par[:NX]
-    d = ca.reshape(par[NX:], 3, steps)
-    z0 = eta0 / ca.DM(state_scale(cfg))
-    z_prev = ca.horzcat(z0, x[NU:NU + NX, :steps - 1]) if steps > 1 else z0
-    g, loss = interval(z_prev, x, d)
-    nlp = {"x": ca.vec(x), "p": par, "f": ca.sum2(loss) / steps, "g": ca.vec(g)}
-    opts = {"expand": True, "print_time": False,
-            "ipopt": {"print_level": 0, "max_iter": max_iter if max_iter is not None else o.max_iter,
-                      "tol": o.tol, "sb": "yes", "mu_strategy": "adaptive"}}
-    if warm_start:
-        opts["ipopt"].update({"warm_start_init_point": "yes", "warm_start_bound_push": 1e-9,
-                              "warm_start_mult_bound_push": 1e-9, "mu_init": 1e-6})
-    solver = ca.nlpsol("ocp", "ipopt", nlp, opts)
-
-    inf = math.inf
-    lbw = np.array([-o.u_max] * NU + [-inf] * NX + [0.0] * NS)
-    ubw = np.array([o.u_max] * NU + [inf] * NX + [inf] * NS)
-    p = cfg.drive
-    lbgi = np.array([0.0] * NX + [1.0 - p.band, -inf, -inf])
-    ubgi = np.array([0.0] * NX + [inf, 1.0 + p.band, 1.0])
-    return OcpNlp(cfg=cfg, steps=steps, solver=solver, lbx=np.tile(lbw, steps), ubx=np.tile(ubw, steps),
-                  lbg=np.tile(lbgi, steps), ubg=np.tile(ubgi, steps), build_time=time.perf_counter() - t0)
+    build = _build_plant if cfg.ocp.formulation == "plant" else _build_closed_loop
+    return build(cfg, steps, max_iter, warm_start)

@@ -264,6 +264,12 @@ class OcpParams(_Section):
     tol: float = _f(1e-6, "pos", "Ipopt tolerance")
     smoothing: float = _f(1e-4, "pos", "smoothing of the saturation, per unit")
     u_max: float = _f(1.0, "pos", "bound on |u| components")
+    formulation: str = _f("plant", "str", "'plant': exact NLP in the modulation m_g, u unrestricted (the paper's "
+                          "interconnection); 'closed_loop': smoothed closed loop in u with the u_max box")
+
+    def _check(self) -> None:
+        if self.formulation not in ("plant", "closed_loop"):
+            raise ConfigError(f"ocp.formulation = {self.formulation!r} is invalid: must be 'plant' or 'closed_loop'")
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,247 @@
+"""OCP bounds of sets of faults: parallel solves, on-disk cache, resume, failures recorded.
+
+Each fault (a :class:`~ocp.scenarios.Profile`) is solved by :mod:`ocp.nlp` from
+the full-load operating point, and the optimal ``u`` is replayed on the exact
+model. Work is spread over local worker processes or a Dask cluster through the
+same ``concurrent.futures`` interface. Results are written by the calling
+process (workers need no shared file system), one JSON record and one ``.npz``
+trajectory per fault, atomically, under a key that hashes the model, the loss,
+the solver settings, the formulation version and the fault: a killed run
+resumes where it stopped and nothing is reused after a parameter change.
+
+Dask workers should run one thread each (``dask worker --nthreads 1``): a
+worker process builds each NLP once and solves one fault at a time.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import multiprocessing
+import os
+import traceback
+from contextlib import contextmanager
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from .closed_loop import simulate
+from .metrics import trajectory_metrics
+from .nlp import build_nlp
+from .params import Config
+from .scenarios import Profile, disturbance
+from .steady_state import cache_dir, operating_point
+
+__all__ = ["FORMULATION", "bound_key", "solve_bound", "bound_profiles", "load_trajectory", "default_cache",
+           "timing_summary"]
+
+#: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
+FORMULATION = 1
+#: configuration sections a bound depends on
+SECTIONS = ("drive", "controller", "loss", "ocp")
+
+
+def default_cache() -> Path:
+    """``cache_dir()/bounds``."""
+    return cache_dir() / "bounds"
+
+
+def _profile_dict(profile: Profile) -> dict[str, Any]:
+    return {"name": profile.name, "steps": profile.steps, "faults": [asdict(f) for f in profile.faults],
+            "loads": [asdict(ld) for ld in profile.loads]}
+
+
+def bound_key(cfg: Config, profile: Profile) -> str:
+    """Cache key (16 hex digits) of the bound of ``profile`` under ``cfg``."""
+    data = {"formulation": FORMULATION, "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
+            "profile": {k: v for k, v in _profile_dict(profile).items() if k != "name"}}
+    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    """Solve and replay the bound of one fault (what a worker runs).
+
+    Returns
+    -------
+    record : JSON-able figures (see :func:`bound_profiles`, without ``trajectory``)
+    arrays : ``eta`` (T+1, 10), ``u`` (T, 2), ``d`` (T, 3), ``signals`` (T, n) of the exact
+        replay, and ``eta_nlp`` (T+1, 10) of the NLP (smoothed model)
+
+    An Ipopt failure is returned in ``record['status']`` (``success`` False) with
+    the replay of its last iterate; a Python error gives ``status = 'error: ...'``
+    and no arrays.
+    """
+    record: dict[str, Any] = {"name": profile.name, "key": bound_key(cfg, profile), "fault": _profile_dict(profile)}
+    try:
+        eta0 = operating_point(cfg)
+        d = disturbance(profile, cfg.drive)
+        nlp = build_nlp(cfg, profile.steps)
+        sol = nlp.solve(eta0, d)
+        replay = simulate(cfg, eta0, d, sol.u)
+        base = simulate(cfg, eta0, d, with_signals=False)
+    except Exception as exc:  # recorded, so that one bad fault does not stop a set
+        record.update(status=f"error: {type(exc).__name__}: {exc}", success=False,
+                      traceback=traceback.format_exc())
+        return record, {}
+    metrics = trajectory_metrics(replay, cfg)
+    base_metrics = trajectory_metrics(base, cfg)
+    record.update(
+        status=sol.status, success=sol.success, iterations=sol.iterations, solve_time=sol.solve_time,
+        build_time=nlp.build_time, formulation=cfg.ocp.formulation, nlp_objective=sol.objective,
+        nlp_cost=sol.cost, replay_cost=metrics["cost"], smoothing_gap=metrics["cost"] - sol.cost,
+        u_max_abs=float(np.abs(sol.u).max()),
+        replay_max_dv_dc=float(np.abs(replay["eta"][:, 1] - sol.eta[:, 1]).max()),
+        base_cost=base_metrics["cost"], metrics=metrics, base_metrics=base_metrics)
+    return record, {**replay, "eta_nlp": sol.eta}
+
+
+def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:
+    stem = f"{name}-{key}"
+    return cache / f"{stem}.json", cache / f"{stem}.npz"
+
+
+def _atomic_write(path: Path, write: Any) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    write(tmp)
+    tmp.replace(path)
+
+
+def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Write the trajectory, then the record (its presence marks the entry complete)."""
+    json_path, npz_path = _paths(cache, record["name"], record["key"])
+    cache.mkdir(parents=True, exist_ok=True)
+    if arrays:
+        def write_npz(tmp: Path) -> None:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **arrays)
+
+        _atomic_write(npz_path, write_npz)
+        record = {**record, "trajectory": str(npz_path.resolve())}
+    else:
+        record = {**record, "trajectory": None}
+    _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
+    return record
+
+
+def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None:
+    json_path, _ = _paths(cache, profile.name, bound_key(cfg, profile))
+    try:
+        record = json.loads(json_path.read_text())
+    except (FileNotFoundError, ValueError):
+        return None  # absent, or torn by a crash outside the atomic rename: recompute
+    if record.get("trajectory") and not Path(record["trajectory"]).exists():
+        return None
+    return record
+
+
+class _InlineExecutor(cf.Executor):
+    """Runs each task at submission, in this process (one worker: no process start, NLP reused)."""
+
+    def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> cf.Future:
+        future: cf.Future = cf.Future()
+        try:
+            future.set_result(fn(*args, **kwargs))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
+            future.set_exception(exc)
+        return future
+
+
+@contextmanager
+def _executor(workers: int, scheduler: Any) -> Iterator[cf.Executor]:
+    """A ``concurrent.futures`` executor: Dask (address or Client), worker processes, or inline."""
+    if scheduler is not None:
+        from distributed import Client
+
+        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+        try:
+            with client.get_executor(pure=False) as ex:
+                yield ex
+        finally:
+            if client is not scheduler:
+                client.close()
+    elif workers > 1:
+        # spawn: a fresh interpreter per worker, safe next to the threads of a Dask client or tqdm
+        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            yield ex
+    else:
+        yield _InlineExecutor()
+
+
+def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None = None, scheduler: Any = None,
+                   cache: str | Path | None = None, progress: bool = True, force: bool = False) -> list[dict]:
+    """OCP bounds of a list of faults, in parallel, cached.
+
+    Parameters
+    ----------
+    cfg : configuration (model, loss, ``cfg.ocp`` solver settings); faults start from
+        :func:`~ocp.steady_state.operating_point`
+    profiles : faults to bound (e.g. :func:`~ocp.scenarios.fault_set`); names need not be unique
+    workers : local worker processes (default: ``os.cpu_count()``); 1 solves in this process
+    scheduler : Dask scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``;
+        overrides ``workers``
+    cache : folder of the results (default :func:`default_cache`); entries are keyed by
+        :func:`bound_key`, so one folder serves any number of configurations
+    progress : show a tqdm progress bar (stderr)
+    force : recompute entries already in the cache
+
+    Returns
+    -------
+    One record per profile, in the order given, each a dict with
+
+    - ``name``, ``key``, ``fault`` (``steps``, ``faults``, ``loads`` of the profile)
+    - ``status`` (Ipopt ``return_status``, or ``"error: ..."``), ``success`` (bool),
+      ``iterations``, ``solve_time`` (s, the Ipopt call), ``build_time`` (s, NLP construction,
+      paid once per worker and horizon)
+    - ``nlp_objective`` (Ipopt's objective, slacks included), ``nlp_cost`` (spec loss of the NLP
+      state trajectory), ``replay_cost`` (spec loss of the optimal ``u`` on the exact model:
+      *the bound*), ``smoothing_gap = replay_cost - nlp_cost``, ``replay_max_dv_dc`` (V, largest
+      difference of the two ``v_dc`` trajectories), ``base_cost``
+    - ``metrics`` and ``base_metrics``: :func:`~ocp.metrics.trajectory_metrics` of the replay and
+      of the base controller (``u = 0``)
+    - ``trajectory``: path of an ``.npz`` with the replay (``eta``, ``u``, ``d``, ``signals``, as
+      :func:`~ocp.closed_loop.simulate`) and ``eta_nlp``; read it with :func:`load_trajectory`.
+      None for an ``error`` record.
+
+    Failed solves are records with ``success`` False, never exceptions; they are
+    cached like the others (``force=True`` retries them).
+    """
+    cache = Path(cache) if cache is not None else default_cache()
+    workers = (os.cpu_count() or 1) if workers is None else workers
+    if workers < 1:
+        raise ValueError(f"workers = {workers} is invalid: must be >= 1")
+    results: list[dict | None] = [None if force else _cached(cache, cfg, p) for p in profiles]
+    todo = [i for i, r in enumerate(results) if r is None]
+    from tqdm import tqdm
+
+    with tqdm(total=len(profiles), initial=len(profiles) - len(todo), desc="bounds", unit="fault",
+              disable=not progress) as bar:
+        if todo:
+            with _executor(min(workers, len(todo)), scheduler) as ex:
+                futures = {ex.submit(solve_bound, cfg, profiles[i]): i for i in todo}
+                for fut in cf.as_completed(futures):
+                    record, arrays = fut.result()
+                    results[futures[fut]] = _store(cache, record, arrays)
+                    bar.update(1)
+                    if not record["success"]:
+                        bar.write(f"{record['name']}: {record['status']}")
+    return results  # type: ignore[return-value]
+
+
+def load_trajectory(record: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The replayed trajectory of a record (``eta``, ``u``, ``d``, ``signals``, ``eta_nlp``)."""
+    if not record.get("trajectory"):
+        raise ValueError(f"bound {record.get('name')!r} has no trajectory (status {record.get('status')!r})")
+    with np.load(record["trajectory"]) as data:
+        return {k: data[k] for k in data.files}
+
+
+def timing_summary(records: list[dict[str, Any]]) -> dict[str, float]:
+    """Median, p95 and max of ``solve_time`` over records that have one, s."""
+    t = np.array([r["solve_time"] for r in records if "solve_time" in r])
+    if t.size == 0:
+        return {}
+    return {"solve_time_median": float(np.median(t)), "solve_time_p95": float(np.percentile(t, 95)),
+            "solve_time_max": float(t.max()), "n": int(t.size)}
