@@ -137,21 +137,9 @@ def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None
     return record
 
 
-class _InlineExecutor(cf.Executor):
-    """Runs each task at submission, in this process (one worker: no process start, NLP reused)."""
-
-    def submit(self, fn: Any, /, *args: Any, **kwargs: Any) -> cf.Future:
-        future: cf.Future = cf.Future()
-        try:
-            future.set_result(fn(*args, **kwargs))
-        except BaseException as exc:  # noqa: BLE001 - handed to the caller through the future
-            future.set_exception(exc)
-        return future
-
-
 @contextmanager
 def _executor(workers: int, scheduler: Any) -> Iterator[cf.Executor]:
-    """A ``concurrent.futures`` executor: Dask (address or Client), worker processes, or inline."""
+    """A ``concurrent.futures`` executor: Dask (address or Client) or local worker processes."""
     if scheduler is not None:
         from distributed import Client
 
@@ -162,12 +150,25 @@ def _executor(workers: int, scheduler: Any) -> Iterator[cf.Executor]:
         finally:
             if client is not scheduler:
                 client.close()
-    elif workers > 1:
-        # spawn: a fresh interpreter per worker, safe next to the threads of a Dask client or tqdm
+    else:
+        # spawn: a fresh interpreter per worker, safe next to the threads of tqdm or a Dask client
         with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
             yield ex
-    else:
-        yield _InlineExecutor()
+
+
+def _completed(cfg: Config, profiles: list[Profile], todo: list[int], workers: int,
+               scheduler: Any) -> Iterator[tuple[int, tuple[dict[str, Any], dict[str, np.ndarray]]]]:
+    """``(index, solve_bound(...))`` as each fault finishes; one local worker solves in this process."""
+    if not todo:
+        return
+    if scheduler is None and workers == 1:
+        for i in todo:
+            yield i, solve_bound(cfg, profiles[i])
+        return
+    with _executor(workers, scheduler) as ex:
+        futures = {ex.submit(solve_bound, cfg, profiles[i]): i for i in todo}
+        for fut in cf.as_completed(futures):
+            yield futures[fut], fut.result()
 
 
 def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None = None, scheduler: Any = None,
@@ -218,15 +219,11 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
 
     with tqdm(total=len(profiles), initial=len(profiles) - len(todo), desc="bounds", unit="fault",
               disable=not progress) as bar:
-        if todo:
-            with _executor(min(workers, len(todo)), scheduler) as ex:
-                futures = {ex.submit(solve_bound, cfg, profiles[i]): i for i in todo}
-                for fut in cf.as_completed(futures):
-                    record, arrays = fut.result()
-                    results[futures[fut]] = _store(cache, record, arrays)
-                    bar.update(1)
-                    if not record["success"]:
-                        bar.write(f"{record['name']}: {record['status']}")
+        for i, (record, arrays) in _completed(cfg, profiles, todo, min(workers, max(len(todo), 1)), scheduler):
+            results[i] = _store(cache, record, arrays)  # as each finishes: a killed run keeps what is done
+            bar.update(1)
+            if not record["success"]:
+                bar.write(f"{record['name']}: {record['status']}")
     return results  # type: ignore[return-value]
 
 

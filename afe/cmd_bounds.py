@@ -1,0 +1,78 @@
+"""``afe bounds``: offline OCP bounds of a fault set (parallel, cached, resumable)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+
+from afe.common import add_common, config_from, print_json
+from ocp.bounds import bound_profiles, default_cache, timing_summary
+from ocp.params import Config
+from ocp.scenarios import Profile, fault_set, parse_profile, test_profile
+
+SETS = ("train", "heldout", "test")
+#: figures of ``--json`` per fault, besides the replayed metrics
+FIELDS = ("name", "status", "success", "iterations", "solve_time", "nlp_cost", "replay_cost", "smoothing_gap",
+          "base_cost", "u_max_abs")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bounds", help="offline OCP bounds of a fault set with Ipopt",
+                       description="Offline OCP bounds (non-causal optimal u, replayed on the exact model) of a "
+                                   "fault set. Results are cached per configuration and fault in --out, so an "
+                                   "interrupted run resumes; failed solves are recorded with their Ipopt status.")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument("--set", choices=SETS, default="heldout", help="fault set (default heldout)")
+    what.add_argument("--profile", action="append", metavar="SPEC",
+                      help="a profile as in afe simulate --profile (repeatable) instead of a set")
+    p.add_argument("--steps", type=int, help="horizon for --profile given by events (default scenarios.horizon)")
+    p.add_argument("--limit", type=int, metavar="N", help="only the first N faults of the set")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="local worker processes (default: CPU count)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786 "
+                                                          "(workers: dask worker --nthreads 1)")
+    add_common(p, out_default=str(default_cache()))
+    p.set_defaults(func=run)
+
+
+def _profiles(args: argparse.Namespace, cfg: Config) -> tuple[str, list[Profile]]:
+    if args.profile:
+        return "profiles", [parse_profile(spec, cfg, args.steps) for spec in args.profile]
+    profiles = [test_profile(cfg)] if args.set == "test" else fault_set(cfg, args.set)
+    if args.limit is not None:
+        if args.limit < 1:
+            raise ValueError(f"--limit {args.limit} is invalid: must be >= 1")
+        profiles = profiles[:args.limit]
+    return args.set, profiles
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = config_from(args)
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers} is invalid: must be >= 1")
+    label, profiles = _profiles(args, cfg)
+    out = Path(args.out)
+    records = bound_profiles(cfg, profiles, workers=args.workers, scheduler=args.scheduler, cache=out,
+                             force=args.force)
+    summary = {"set": label, "n": len(records), "failed": sum(not r["success"] for r in records),
+               **timing_summary(records)}
+    # the summary is derived from the cache entries, so rewriting it loses nothing
+    summary_path = out / f"summary_{label}.json"
+    summary_path.write_text(json.dumps({"summary": summary, "records": records}, indent=1))
+    if args.json:
+        print_json({"summary": summary,
+                    "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]})
+        return 0
+    print(f"{'fault':>14s} {'status':>24s} {'it':>4s} {'time s':>7s} {'bound':>10s} {'base':>10s} "
+          f"{'v_dc min':>9s} {'base min':>9s} {'outside s':>9s}")
+    for r in records:
+        m, b = r.get("metrics") or {}, r.get("base_metrics") or {}
+        print(f"{r['name']:>14s} {r['status'][:24]:>24s} {r.get('iterations', -1):>4d} {r.get('solve_time', 0):7.2f} "
+              f"{r.get('replay_cost', float('nan')):10.3g} {r.get('base_cost', float('nan')):10.3g} "
+              f"{m.get('v_dc_min', float('nan')):9.1f} {b.get('v_dc_min', float('nan')):9.1f} "
+              f"{m.get('time_outside_band', float('nan')):9.4f}")
+    print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()))
+    print(f"wrote {summary_path}")
+    return 0

@@ -1,0 +1,112 @@
+"""OCP bounds (ocp.nlp, ocp.bounds): optimality at rest, replay gap, failures, Dask, cache, resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ocp import bounds
+from ocp.bounds import bound_key, bound_profiles, load_trajectory
+from ocp.closed_loop import simulate
+from ocp.metrics import trajectory_metrics
+from ocp.nlp import build_nlp
+from ocp.params import Config, LossParams, OcpParams
+from ocp.scenarios import balanced, disturbance, phase_drop
+
+STEPS = 240
+FAULT = phase_drop(STEPS, 40, 200, 1.0)
+
+
+@pytest.fixture(scope="module")
+def closed_loop_cfg():
+    return Config(ocp=OcpParams(formulation="closed_loop"))
+
+
+@pytest.mark.parametrize("formulation", ["plant", "closed_loop"])
+def test_no_fault_optimum_is_base(formulation, eta0):
+    cfg = Config(ocp=OcpParams(formulation=formulation))
+    prof = balanced(STEPS)
+    d = disturbance(prof, cfg.drive)
+    sol = build_nlp(cfg, STEPS).solve(eta0, d)
+    base = trajectory_metrics(simulate(cfg, eta0, d), cfg)["cost"]
+    replay = trajectory_metrics(simulate(cfg, eta0, d, sol.u), cfg)["cost"]
+    assert sol.success, sol.status
+    # the loss is flat near the optimum (~1e-12), so u is zero to Ipopt's tolerance: 1e-3 is 5 V of converter
+    # voltage; the last steps barely affect the loss and drift more
+    assert np.abs(sol.u[:-20]).max() < 1e-3
+    assert np.abs(sol.u).max() < 1e-2
+    assert replay == pytest.approx(base, abs=1e-10)
+
+
+def test_plant_bound_replays_exactly(cfg, eta0, tmp_path):
+    rec, = bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert rec["success"], rec["status"]
+    assert rec["replay_cost"] < 1e-3 * rec["base_cost"]
+    assert abs(rec["smoothing_gap"]) < 1e-8  # exact formulation: Ipopt tolerance only
+    assert rec["replay_max_dv_dc"] < 1.0
+    traj = load_trajectory(rec)
+    assert traj["eta"].shape == (STEPS + 1, 10) and traj["u"].shape == (STEPS, 2)
+
+
+def test_closed_loop_replay_within_smoothing_gap(closed_loop_cfg, tmp_path):
+    rec, = bound_profiles(closed_loop_cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert rec["success"], rec["status"]
+    # documented gap for smoothing 1e-4: well below 1e-6 per unit of loss, against a base cost of ~20
+    assert abs(rec["smoothing_gap"]) < 1e-6
+    assert rec["replay_cost"] < 1e-4 * rec["base_cost"]
+    assert rec["u_max_abs"] <= closed_loop_cfg.ocp.u_max + 1e-9
+
+
+@pytest.mark.parametrize("formulation", ["plant", "closed_loop"])
+def test_forced_failure_is_recorded(formulation, tmp_path):
+    cfg = Config(ocp=OcpParams(max_iter=1, formulation=formulation))
+    rec, = bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert not rec["success"]
+    assert rec["status"] == "Maximum_Iterations_Exceeded"
+    assert json.loads((tmp_path / f"{FAULT.name}-{rec['key']}.json").read_text())["status"] == rec["status"]
+
+
+def test_dask_local_cluster_matches_local(cfg, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    profiles = [FAULT, phase_drop(STEPS, 60, 180, 0.5)]
+    local = bound_profiles(cfg, profiles, workers=1, cache=tmp_path / "local", progress=False)
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        remote = bound_profiles(cfg, profiles, scheduler=client, cache=tmp_path / "dask", progress=False)
+    for a, b in zip(local, remote):
+        assert a["key"] == b["key"] and a["status"] == b["status"]
+        assert b["replay_cost"] == pytest.approx(a["replay_cost"], rel=1e-9, abs=1e-14)
+        np.testing.assert_allclose(load_trajectory(b)["u"], load_trajectory(a)["u"], rtol=1e-9, atol=1e-12)
+
+
+def _count_solves(monkeypatch):
+    calls = []
+    real = bounds.solve_bound
+
+    def counting(cfg, profile):
+        calls.append(profile.name)
+        return real(cfg, profile)
+
+    monkeypatch.setattr(bounds, "solve_bound", counting)
+    return calls
+
+
+def test_cache_invalidated_by_parameter_change(cfg, tmp_path, monkeypatch):
+    calls = _count_solves(monkeypatch)
+    bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert calls == [FAULT.name]
+    changed = cfg.replace(loss=LossParams(alpha_v=2e4))
+    assert bound_key(changed, FAULT) != bound_key(cfg, FAULT)
+    bound_profiles(changed, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert calls == [FAULT.name, FAULT.name]
+
+
+def test_resume_solves_only_missing(cfg, tmp_path, monkeypatch):
+    profiles = [FAULT, phase_drop(STEPS, 60, 180, 0.5)]
+    bound_profiles(cfg, profiles[:1], workers=1, cache=tmp_path, progress=False)  # the part a killed run finished
+    (tmp_path / ".junk.tmp").write_text("{")  # a torn temporary file is ignored
+    calls = _count_solves(monkeypatch)
+    recs = bound_profiles(cfg, profiles, workers=1, cache=tmp_path, progress=False)
+    assert calls == [profiles[1].name]
+    assert [r["name"] for r in recs] == [p.name for p in profiles]
