@@ -1,0 +1,126 @@
+"""Receding-horizon NMPC through the rPB input ``u``, causal and oracle.
+
+At every step ``t`` the controller measures the full state ``eta_t`` and the
+disturbance ``d_t``, solves the exact plant-space NLP of :mod:`ocp.nlp`
+(``formulation = "plant"``) over ``cfg.mpc.horizon`` steps, applies
+``u_t = m_0 - m_b,t`` (the first optimal modulation, as an offset to the base
+controller's ``m_b`` at the measured state) and shifts the primal-dual solution
+as the warm start of the next step. The shaft trajectory ``w``, ``tau_m`` over
+the horizon, which ``u`` cannot change, is predicted by simulating the closed
+loop on the predicted disturbance.
+
+- **causal** (``run_mpc``): the predicted disturbance is the measured ``d_t`` held
+  as it is over the horizon (grid-voltage vector and load frozen in the
+  alpha-beta frame), as the issue specifies for a real drive. Over the default
+  20 steps (a quarter of a grid period) the real vector turns by 90 degrees, so
+  this prediction is poor even without a fault; it is the issue's definition.
+- **oracle** (``run_mpc_oracle``): the true future ``d_{t..t+N-1}``; past the end
+  of the profile the grid continues as the profile's last event leaves it.
+
+``step_time`` is the wall time of the controller's computation at each step
+(prediction + Ipopt), which is what a real-time implementation would have to
+fit into the sampling period ``h``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+
+from .closed_loop import SIGNALS, closed_loop_function, signals_function, simulate
+from .nlp import PlantNlp, build_nlp
+from .params import Config
+from .scenarios import Profile, disturbance
+
+__all__ = ["run_mpc", "run_mpc_oracle", "mpc_rollout"]
+
+_K_TAU = SIGNALS.index("tau_m")
+_K_M = SIGNALS.index("m_a")
+_K_MB = SIGNALS.index("mb_a")
+
+
+def _mpc_nlp(cfg: Config) -> PlantNlp:
+    plant_cfg = cfg.replace(ocp=dataclasses.replace(cfg.ocp, formulation="plant"))
+    nlp = build_nlp(plant_cfg, cfg.mpc.horizon, max_iter=cfg.mpc.max_iter, warm_start=True)
+    assert isinstance(nlp, PlantNlp)
+    return nlp
+
+
+def _shift(v: np.ndarray, width: int) -> np.ndarray:
+    """Drop the first step of a per-step vector and repeat the last (the warm start of the next step)."""
+    return np.concatenate([v[width:], v[-width:]])
+
+
+def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,
+                plant_cfg: Config | None = None) -> dict[str, np.ndarray]:
+    """Run the NMPC on ``profile`` from ``eta0`` (10,).
+
+    Parameters
+    ----------
+    cfg : the model the controller predicts with (``cfg.mpc``: horizon, max_iter)
+    oracle : predict with the true future disturbance instead of the held measurement
+    plant_cfg : the drive it acts on (default ``cfg``)
+
+    Returns
+    -------
+    The trajectory dict of :func:`ocp.closed_loop.simulate` (``eta`` (T+1, 10), ``u`` (T, 2),
+    ``d`` (T, 3), ``signals``) plus ``step_time`` (T,) s, ``solver_success`` (T,) bool and
+    ``solver_iterations`` (T,).
+    """
+    plant = plant_cfg or cfg
+    n = cfg.mpc.horizon
+    nlp = _mpc_nlp(cfg)
+    steps = profile.steps
+    d_true = disturbance(profile, plant.drive)
+    d_model = disturbance(dataclasses.replace(profile, steps=steps + n), cfg.drive) if oracle else None
+    f_plant = closed_loop_function(plant)
+    f_sig = signals_function(cfg)
+    eta = np.zeros((steps + 1, 10))
+    eta[0] = np.asarray(eta0, dtype=float).reshape(10)
+    u = np.zeros((steps, 2))
+    step_time = np.zeros(steps)
+    success = np.zeros(steps, dtype=bool)
+    iterations = np.zeros(steps, dtype=int)
+    x_prev = lam_x = lam_g = None
+    for t in range(steps):
+        t0 = time.perf_counter()
+        d_hat = d_model[t:t + n] if oracle else np.repeat(d_true[t:t + 1], n, axis=0)
+        pred = simulate(cfg, eta[t], d_hat)  # shaft prediction (independent of u) and the u = 0 guess
+        w, tau_m = pred["eta"][:-1, 0], pred["signals"][:, _K_TAU]
+        if x_prev is None:
+            x0 = nlp.pack(pred["signals"][:, _K_M:_K_M + 2], pred["eta"][1:, 1:4])
+        else:
+            x0 = _shift(x_prev, x_prev.size // n)
+        sol, stats, _ = nlp.ipopt.call(x0, nlp.parameters(eta[t, 1:4], w, tau_m, d_hat), lam_x, lam_g)
+        x = np.asarray(sol["x"]).ravel()
+        m0 = x[:2]
+        if np.all(np.isfinite(m0)):
+            mb = np.asarray(f_sig(eta[t], np.zeros(2), d_true[t])).ravel()[_K_MB:_K_MB + 2]
+            u[t] = m0 - mb
+            x_prev = x
+            lam_x = _shift(np.asarray(sol["lam_x"]).ravel(), x.size // n)
+            lam_g = _shift(np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_g"]).size // n)
+        else:  # a failed solve falls back to the base controller and a cold start
+            x_prev = lam_x = lam_g = None
+        step_time[t] = time.perf_counter() - t0
+        success[t] = bool(stats["success"])
+        iterations[t] = int(stats.get("iter_count", -1))
+        eta[t + 1] = np.asarray(f_plant(eta[t], u[t], d_true[t])).ravel()
+    signals = np.asarray(signals_function(plant).map(steps)(eta[:-1].T, u.T, d_true.T)).T
+    return {"eta": eta, "u": u, "d": d_true, "signals": signals, "step_time": step_time,
+            "solver_success": success, "solver_iterations": iterations}
+
+
+def run_mpc(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+            **_: Any) -> dict[str, np.ndarray]:
+    """Causal NMPC (grid voltage held as measured over the horizon); see :func:`mpc_rollout`."""
+    return mpc_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg)
+
+
+def run_mpc_oracle(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+                   **_: Any) -> dict[str, np.ndarray]:
+    """Oracle NMPC (knows the future grid voltage); see :func:`mpc_rollout`."""
+    return mpc_rollout(cfg, profile, eta0, oracle=True, plant_cfg=plant_cfg)
