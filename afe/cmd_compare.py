@@ -18,7 +18,7 @@ from ocp.params import Config
 from ocp.scenarios import test_profile
 
 #: the costly controllers' scenarios on the shipped defaults, chosen to fit the 10-minute budget
-DEFAULT_COSTLY = "test_first,heldout:0-2"
+DEFAULT_COSTLY = "test_first,heldout:0-4"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

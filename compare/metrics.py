@@ -162,7 +162,9 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     -------
     The keys of :func:`ocp.metrics.trajectory_metrics`, plus ``longest_above_i_max`` (s),
     the spectrum keys of :func:`current_spectrum`, the residual keys of :func:`residual`
-    and the step-time keys of :func:`step_time_metrics`; NaN where not applicable.
+    and the step-time keys of :func:`step_time_metrics`; ``solver_fail_frac``, the share of
+    steps whose online solve failed, where the trajectory has ``solver_success`` (T,).
+    Keys that do not apply are left out.
     """
     p = cfg.drive
     out = trajectory_metrics(traj, cfg)
@@ -175,4 +177,6 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
         out.update(residual(traj, base, cfg, end))
     if "step_time" in traj:
         out.update(step_time_metrics(traj["step_time"], p.h))
+    if "solver_success" in traj:  # online optimisers (MPC) report each step's solve
+        out["solver_fail_frac"] = float(1.0 - np.mean(traj["solver_success"]))
     return out

@@ -69,9 +69,11 @@ def available_controllers() -> dict[str, str]:
             if name == OCP:
                 importlib.import_module("ocp.bounds").bound_profiles
             else:
-                get_runner(name)
+                shipped = getattr(importlib.import_module(get_runner(name).__module__), "SHIPPED", None)
+                if shipped is not None and not Path(shipped).exists():
+                    raise FileNotFoundError(f"its shipped checkpoint {shipped} is missing")
             status[name] = "ok"
-        except (ImportError, AttributeError) as exc:
+        except (ImportError, AttributeError, FileNotFoundError) as exc:
             status[name] = f"not available ({exc})"
     return status
 

@@ -17,8 +17,8 @@ from ocp.metrics import trajectory_metrics
 from ocp.params import load_config
 from ocp.steady_state import operating_point
 
-#: three short faults: 400-479 steps of phase C in 1000-step horizons
-SHORT = "[scenarios]\nfault_length = 400\nhorizon = 1000\n"
+#: three short faults: 200-279 steps of phase C in 400-step horizons
+SHORT = "[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n"
 
 
 @pytest.fixture()
