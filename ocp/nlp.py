@@ -42,6 +42,11 @@ state trajectory (:func:`_controller_along`); replaying it on the closed loop
 reproduces the trajectory (the PI cascade corrects the round-off that an
 open-loop replay of ``m`` would amplify: the DC link with a constant-power load
 is open-loop unstable). ``ocp.u_max`` and ``ocp.smoothing`` are not used.
+Known limit: where the optimal trajectory drives the cascade's integrators onto
+their clamps (long horizons after a deep fault clears, e.g. 4000 steps of the
+first test fault) that correction is lost and the fixed-``u`` replay drifts away
+from the NLP trajectory; :mod:`ocp.bounds` records the largest ``v_dc`` difference
+(``replay_max_dv_dc``) so such cases are visible.
 
 ``formulation = "closed_loop"``: smoothed closed loop in ``u``, with ``|u| <= u_max``
 ----------------------------------------------------------------------------------
