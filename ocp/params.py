@@ -246,13 +246,14 @@ class TrainParams(_Section):
     """BPTT training of rPB."""
 
     _section = "train"
-    epochs: int = _f(200, "posint", "")
+    epochs: int = _f(400, "posint", "epochs (the paper: 2600; 400 fit ~35 min on one shared core, rpb/checkpoints)")
     lr: float = _f(1e-3, "pos", "Adam learning rate")
-    batch: int = _f(300, "posint", "samples per gradient step")
+    batch: int = _f(100, "posint", "samples per gradient step (3 Adam steps per epoch over the 300 faults)")
     seed: int = _f(0, "nonnegint", "")
     checkpoint_every: int = _f(10, "posint", "epochs between checkpoints")
     n_val: int = _f(20, "posint", "held-out samples used for validation")
     threads: int = _f(1, "posint", "torch intra-op threads")
+    unroll: int = _f(4, "posint", "closed-loop steps per compiled call (must divide the horizon, else 1)")
 
 
 @dataclass(frozen=True)

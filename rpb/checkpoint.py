@@ -1,0 +1,150 @@
+"""rPB checkpoints: safetensors files with a metadata block; no pickle anywhere.
+
+A checkpoint holds the model's tensors (``model.*``) and, for a training
+state, the Adam state (``optim.*``) and the shuffling RNG (``rng.shuffle``).
+Its metadata (string to string, JSON values) records the format, the model
+dimensions, the config hash of the sections the controller depends on
+(``drive``, ``controller``, ``loss``, ``rpb``) with those sections in full
+(so that a mismatch can be named), the package version and the training
+seeds. Loading checks all of it and raises :class:`ocp.params.ConfigError`
+(a ValueError) naming what does not match.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from afe import __version__
+from ocp.params import Config, ConfigError, config_hash
+
+from .imc import N_MLP_IN, N_REN_IN, RpbModel
+
+__all__ = ["FORMAT", "MODEL_SECTIONS", "Checkpoint", "dims", "save", "load", "load_model"]
+
+FORMAT = "afe-rpb-checkpoint/1"
+#: the sections a trained controller depends on
+MODEL_SECTIONS = ("drive", "controller", "loss", "rpb")
+
+
+def dims(cfg: Config) -> dict[str, int]:
+    """Model dimensions of ``cfg`` as stored in the metadata."""
+    r = cfg.rpb
+    return {"n_states": r.n_states, "n_neurons": r.n_neurons, "mlp_hidden": r.mlp_hidden,
+            "ren_inputs": N_REN_IN, "mlp_inputs": N_MLP_IN}
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: all tensors by name and the decoded metadata."""
+
+    path: Path
+    tensors: dict[str, torch.Tensor]
+    meta: dict[str, Any]
+
+    def group(self, prefix: str) -> dict[str, torch.Tensor]:
+        """Tensors under ``prefix.``, with the prefix removed."""
+        n = len(prefix) + 1
+        return {k[n:]: v for k, v in self.tensors.items() if k.startswith(prefix + ".")}
+
+
+def save(path: str | Path, cfg: Config, model: RpbModel, info: dict[str, Any] | None = None,
+         extra: dict[str, torch.Tensor] | None = None) -> Path:
+    """Write ``model`` (and ``extra`` tensors, e.g. optimizer state) atomically to ``path``.
+
+    ``info`` holds JSON-serialisable training facts (epoch, best validation loss, ...).
+    """
+    path = Path(path)
+    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors.update({k: v.detach().contiguous() for k, v in (extra or {}).items()})
+    sections = {k: v for k, v in cfg.to_dict().items() if k in MODEL_SECTIONS}
+    meta = {
+        "format": FORMAT,
+        "dims": json.dumps(dims(cfg)),
+        "config_hash": config_hash(cfg, MODEL_SECTIONS),
+        "config": json.dumps(sections, sort_keys=True),
+        "version": __version__,
+        "train_seed": str(cfg.train.seed),
+        "scenario_seed": str(cfg.scenarios.train_seed),
+        "info": json.dumps(info or {}),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    tmp.replace(path)
+    return path
+
+
+def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    if not path.exists():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"checkpoint {path} is corrupt or not a safetensors file: {exc}") from None
+    return tensors, meta
+
+
+def _diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
+    out = []
+    for sec in sorted(set(stored) | set(current)):
+        a, b = stored.get(sec, {}), current.get(sec, {})
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                out.append(f"{sec}.{key} = {a.get(key)!r} in the checkpoint, {b.get(key)!r} in the config")
+    return out
+
+
+def load(path: str | Path, cfg: Config) -> Checkpoint:
+    """Read and validate a checkpoint against ``cfg`` (format, dimensions, config, tensor shapes)."""
+    path = Path(path)
+    tensors, meta = _read(path)
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"checkpoint {path} is not an afe-rpb checkpoint (format {meta.get('format')!r}, "
+                         f"expected {FORMAT!r})")
+    try:
+        stored_dims = json.loads(meta["dims"])
+        stored_cfg = json.loads(meta["config"])
+        info = json.loads(meta.get("info", "{}"))
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"checkpoint {path} has corrupt metadata: {exc}") from None
+    want = dims(cfg)
+    bad = [f"{k}: {stored_dims.get(k)} in the checkpoint, {v} in the config" for k, v in want.items()
+           if stored_dims.get(k) != v]
+    if bad:
+        raise ConfigError(f"checkpoint {path} has other model dimensions (rpb section): " + "; ".join(bad))
+    if meta.get("config_hash") != config_hash(cfg, MODEL_SECTIONS):
+        current = {k: v for k, v in cfg.to_dict().items() if k in MODEL_SECTIONS}
+        diffs = _diff(stored_cfg, current) or ["the stored config hash differs"]
+        raise ConfigError(f"checkpoint {path} was trained for another configuration: " + "; ".join(diffs))
+    decoded = dict(meta)
+    decoded.update(dims=stored_dims, config=stored_cfg, info=info)
+    return Checkpoint(path, tensors, decoded)
+
+
+def load_model(path: str | Path, cfg: Config) -> RpbModel:
+    """The trained :class:`RpbModel` of a checkpoint (float64), validated against ``cfg``."""
+    ckpt = load(path, cfg)
+    model = RpbModel(cfg, seed=0)
+    state = ckpt.group("model")
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    if missing:
+        raise ValueError(f"checkpoint {ckpt.path} lacks the tensors {', '.join(missing)}")
+    for k, v in expected.items():
+        if tuple(state[k].shape) != tuple(v.shape):
+            raise ValueError(f"checkpoint {ckpt.path}: tensor {k} has shape {tuple(state[k].shape)}, "
+                             f"the model needs {tuple(v.shape)}")
+    model.load_state_dict({k: state[k].to(torch.float64) for k in expected})
+    return model

@@ -1,0 +1,149 @@
+"""rPB on the CasADi benchmark: the trained REN and MLP rebuilt as CasADi expressions.
+
+The weights of a checkpoint become constant matrices in CasADi SX
+expressions of the same equations as :mod:`rpb.imc` (same input scaling,
+same order of operations), and the IMC loop is closed around the benchmark's
+own closed-loop function: the plant is
+``closed_loop_function(plant_cfg)`` driven by the real disturbance, the
+internal model ``closed_loop_function(cfg)`` driven by the nominal grid
+voltage. The rollout is one ``mapaccum`` over the augmented state
+``z = [eta (10), hat (10), x_ren (n)]``. The window ``sigma`` is a causal
+function of the measured grid voltage alone (:func:`rpb.imc.window`), so it
+is computed before the rollout, step for step what an online evaluation
+gives.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+import torch
+
+from ocp.closed_loop import closed_loop_function, signals_function
+from ocp.params import Config
+from ocp.scenarios import Profile, disturbance
+
+from .checkpoint import load_model
+from .imc import RpbModel, state_base, window
+
+__all__ = ["SHIPPED", "controller_function", "imc_step_function", "run_rpb"]
+
+#: the shipped controller, trained with the defaults (``afe train``), see rpb/checkpoints/paper.json
+SHIPPED = Path(__file__).parent / "checkpoints" / "paper.safetensors"
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float64).numpy()
+
+
+def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: ca.SX,
+             sig: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """``(u (2), x_next (n))`` of M_2 * M_inf at one step, as CasADi expressions."""
+    p = cfg.drive
+    with torch.no_grad():
+        m = model.ren.matrices()
+    pre, D11, post = _np(m.pre), _np(m.D11), _np(m.post)
+    n, q = model.ren.n_states, model.ren.n_neurons
+    base = state_base(cfg)
+    meas = [eta[1], eta[2], eta[3], d[1], d[2]]
+    scale = [1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g]
+    ren_in = ca.vertcat(*[(eta[k] - hat[k]) / base[k] for k in range(10)],
+                        *[sig * meas[k] * scale[k] for k in range(5)])
+    b = ca.mtimes(ca.DM(pre), ca.vertcat(x, ren_in))
+    ws: list[ca.SX] = []
+    for i in range(q):
+        v = b[i]
+        for j in range(i):
+            v = v + D11[i, j] * ws[j]
+        ws.append(ca.tanh(v))
+    out = ca.mtimes(ca.DM(post), ca.vertcat(x, *ws, ren_in))
+    y, x_next = out[:2], out[2:2 + n]
+    m_in = [d[1], d[2], eta[1], eta[2], eta[3], d[0]]
+    m_scale = [1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max]
+    z = ca.vertcat(*[m_in[k] * m_scale[k] for k in range(6)])
+    layers = model.mlp.params()
+    for k, (W, bias) in enumerate(layers):
+        z = ca.mtimes(ca.DM(_np(W)), z) + ca.DM(_np(bias))
+        z = ca.tanh(z) if k == len(layers) - 1 else 1.0 / (1.0 + ca.exp(-z))
+    return y * z, x_next
+
+
+def controller_function(model: RpbModel, cfg: Config) -> ca.Function:
+    """``rpb(eta[10], hat[10], x[n], d[3], d_nom[3], sigma) -> (u[2], x_next[n], hat_next[10])``.
+
+    What the controller computes at one step: the rPB offset, the REN's next
+    state and the internal model's prediction of the next plant state.
+    """
+    n = model.ren.n_states
+    eta, hat, x = ca.SX.sym("eta", 10), ca.SX.sym("hat", 10), ca.SX.sym("x", n)
+    d, dn, sig = ca.SX.sym("d", 3), ca.SX.sym("d_nom", 3), ca.SX.sym("sigma")
+    u, x_next = _ren_mlp(model, cfg, eta, hat, x, d, sig)
+    hat_next = closed_loop_function(cfg)(eta, u, dn)
+    return ca.Function("rpb", [eta, hat, x, d, dn, sig], [u, x_next, hat_next],
+                       ["eta", "hat", "x", "d", "d_nom", "sigma"], ["u", "x_next", "hat_next"])
+
+
+def imc_step_function(model: RpbModel, cfg: Config, plant_cfg: Config | None = None) -> ca.Function:
+    """``imc(z[20+n], inp[7]) -> (z_next, u[2])`` with ``z = [eta, hat, x]``, ``inp = [d, d_nom, sigma]``."""
+    n = model.ren.n_states
+    z, inp = ca.SX.sym("z", 20 + n), ca.SX.sym("inp", 7)
+    eta, hat, x = z[:10], z[10:20], z[20:]
+    d, dn, sig = inp[:3], inp[3:6], inp[6]
+    u, x_next, hat_next = controller_function(model, cfg)(eta, hat, x, d, dn, sig)
+    eta_next = closed_loop_function(plant_cfg or cfg)(eta, u, d)
+    return ca.Function("imc", [z, inp], [ca.vertcat(eta_next, hat_next, x_next), u], ["z", "inp"],
+                       ["z_next", "u"])
+
+
+def _step_times(ctrl: ca.Function, z: np.ndarray, inp: np.ndarray, n: int) -> np.ndarray:
+    """Seconds per call of the controller function at each step of the trajectory."""
+    out = np.empty(z.shape[0] - 1)
+    for t in range(out.size):
+        args = (z[t, :10], z[t, 10:20], z[t, 20:20 + n], inp[t, :3], inp[t, 3:6], inp[t, 6])
+        t0 = time.perf_counter()
+        ctrl(*args)
+        out[t] = time.perf_counter() - t0
+    return out
+
+
+def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+            checkpoint: str | Path | None = None, model: RpbModel | None = None,
+            **_: Any) -> dict[str, np.ndarray]:
+    """Simulate the benchmark with rPB on ``profile`` from ``eta0`` (the runner of ``afe simulate``).
+
+    Parameters
+    ----------
+    cfg : the model the controller knows (must match the checkpoint)
+    plant_cfg : the drive it acts on (default ``cfg``)
+    checkpoint : a checkpoint file (default :data:`SHIPPED`); ignored when ``model`` is given
+
+    Returns
+    -------
+    The dict of :func:`ocp.closed_loop.simulate` (``eta`` (T+1, 10), ``d``, ``u`` (T, 2),
+    ``signals``) plus ``sigma`` (T,) and ``step_time`` (T,): the seconds of one
+    call of :func:`controller_function` (REN, MLP and internal model; CasADi
+    SX virtual machine, call overhead included) at each step, timed one call
+    at a time on the states of this trajectory.
+    """
+    plant = plant_cfg or cfg
+    if model is None:
+        model = load_model(checkpoint if checkpoint is not None else SHIPPED, cfg)
+    d = disturbance(profile, plant.drive)
+    d_nom = disturbance(profile, cfg.drive, nominal=True)
+    sigma = window(d[:, 1:3], cfg)
+    T, n = d.shape[0], model.ren.n_states
+    eta0 = np.asarray(eta0, dtype=float).reshape(10)
+    z0 = np.concatenate([eta0, eta0, np.zeros(n)])
+    inp = np.column_stack([d, d_nom, sigma])
+    step = imc_step_function(model, cfg, plant)
+    z_traj, u = step.mapaccum("imc_rollout", T)(z0, inp.T)
+    z = np.vstack([z0, np.asarray(z_traj).T])
+    u = np.asarray(u).T
+    eta = z[:, :10]
+    signals = np.asarray(signals_function(plant).map(T)(eta[:-1].T, u.T, d.T)).T
+    step_time = _step_times(controller_function(model, cfg), z, inp, n)
+    return {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma, "step_time": step_time}

@@ -1,0 +1,237 @@
+"""The rPB controller in its IMC loop (paper Section 3), batched in torch for training.
+
+Per step t, with the plant state ``eta_t`` and the internal model's
+prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
+
+- ``p_hat_t = eta_t - hat_t`` where ``hat_t = F(eta_{t-1}, u_{t-1}, d_nom_{t-1})``
+  is the benchmark closed loop driven by the *nominal* grid voltage. In
+  nominal operation ``d = d_nom`` bit for bit, so ``p_hat`` is exactly 0.
+- ``sigma_t`` (:func:`window`) from the measured grid voltage.
+- ``M_2`` (the contracting REN, zero initial state) sees
+  ``[p_hat_t / eta_base (10), sigma_t [v_dc/v_ref, i_g/i_max, v_g/V_g] (5)]``.
+- ``M_inf`` (the bounded MLP) sees ``[v_g/V_g (2), v_dc/v_ref, i_g/i_max (2),
+  tau_l/tau_max]``. Choice where the paper is vague: it lists
+  ``[d, p_hat, v_dc, i_g]`` (16 numbers) but a first width of 6; we give the
+  measured grid voltage ``v_g = v_g_nominal + delta v_g``, which carries the
+  nominal disturbance and the fault that ``p_hat`` reconstructs, plus
+  ``tau_l`` (the other component of d), ``v_dc`` and ``i_g``.
+- ``u_t = M_2 * M_inf`` elementwise, the offset added to the base modulation
+  before the saturation (the ``u`` input of :mod:`ocp.closed_loop`).
+
+All controller inputs are per unit; ``eta_base`` (:func:`state_base`) is the
+per-unit base of each state.
+"""
+
+from __future__ import annotations
+
+import gc
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from ocp.backends import TORCH
+from ocp.closed_loop import torch_step
+from ocp.loss import stage_terms
+from ocp.params import Config
+from ocp.pi_cascade import norm2
+from ocp.scenarios import Profile, disturbance
+
+from .mlp import BoundedMLP, mlp_forward
+from .ren import ContractingREN, Equilibrium, RenMatrices, ren_step
+
+__all__ = ["N_REN_IN", "N_MLP_IN", "state_base", "window", "RpbModel", "Batch", "make_batch", "make_step",
+           "Rollout", "rollout"]
+
+N_REN_IN = 15
+N_MLP_IN = 6
+
+
+def state_base(cfg: Config) -> np.ndarray:
+    """(10,) per-unit base of ``eta``: w_ref, v_ref, i_max (i_a, i_b, i_dc, i_f), tau_max/K_Iw (xi_w),
+    xi_i_max (xi_d, xi_q), v_ref (e_f)."""
+    p, c = cfg.drive, cfg.controller
+    return np.array([p.w_ref, p.v_ref, p.i_max, p.i_max, p.tau_max / c.K_Iw, p.i_max, c.xi_i_max, c.xi_i_max,
+                     p.v_ref, p.i_max])
+
+
+def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
+    """The rPB window ``sigma`` of the spec, causal, per sample.
+
+    ``sigma_t = 1`` where ``| |v_g,t| - V_g | > sigma_eps``; after that
+    condition clears, ``sigma`` stays 1 until the next zero crossing of
+    ``v_g_beta`` (a sign change between t-1 and t; sigma is 0 at that step)
+    and at most ``rpb.hold_max`` steps. ``sigma_t`` depends on ``v_g`` up to t.
+
+    Parameters
+    ----------
+    v_g : (..., T, 2) measured grid voltage alpha-beta, V
+
+    Returns
+    -------
+    (..., T) float array of 0/1
+    """
+    v_g = np.asarray(v_g, dtype=float)
+    raw = np.abs(np.hypot(v_g[..., 0], v_g[..., 1]) - cfg.drive.V_g) > cfg.scenarios.sigma_eps
+    neg = v_g[..., 1] < 0.0
+    sigma = np.zeros(raw.shape, dtype=bool)
+    held = np.zeros(raw.shape[:-1], dtype=int)  # steps since the condition was last true
+    prev = np.zeros(raw.shape[:-1], dtype=bool)
+    for t in range(raw.shape[-1]):
+        cross = (neg[..., t] != neg[..., t - 1]) if t > 0 else np.zeros_like(prev)
+        held = np.where(raw[..., t], 0, held + 1)
+        now = raw[..., t] | (prev & ~cross & (held <= cfg.rpb.hold_max))
+        sigma[..., t] = now
+        prev = now
+    return sigma.astype(float)
+
+
+class RpbModel(nn.Module):
+    """``M_2`` (contracting REN, 15 -> 2) and ``M_inf`` (bounded MLP, 6 -> hidden -> hidden -> 2).
+
+    Initialised from ``torch.Generator().manual_seed(seed)``.
+    """
+
+    def __init__(self, cfg: Config, seed: int) -> None:
+        super().__init__()
+        r = cfg.rpb
+        gen = torch.Generator().manual_seed(seed)
+        self.ren = ContractingREN(N_REN_IN, 2, r.n_states, r.n_neurons, r.eps, r.init_std, gen)
+        self.mlp = BoundedMLP((N_MLP_IN, r.mlp_hidden, r.mlp_hidden, 2), r.init_std, gen)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Disturbances of a batch, time- and feature-major: ``d``, ``d_nom`` (T, 3, B), ``sigma`` (T, 1, B),
+    ``eta0`` (10, B)."""
+
+    d: Tensor
+    d_nom: Tensor
+    sigma: Tensor
+    eta0: Tensor
+
+    def to(self, dtype: torch.dtype) -> "Batch":
+        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype))
+
+    def select(self, idx: Tensor | slice) -> "Batch":
+        """The samples ``idx`` (the last axis)."""
+        return Batch(self.d[..., idx], self.d_nom[..., idx], self.sigma[..., idx], self.eta0[..., idx])
+
+
+def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> Batch:
+    """Stack the profiles (same horizon) of a batch; every sample starts at ``eta0`` (10,). float64."""
+    p = cfg.drive
+    d = np.stack([disturbance(pr, p) for pr in profiles], axis=2)
+    d_nom = np.stack([disturbance(pr, p, nominal=True) for pr in profiles], axis=2)
+    sigma = window(np.transpose(d[:, 1:], (2, 0, 1)), cfg).T[:, None, :]
+    eta = np.repeat(np.asarray(eta0, dtype=float).reshape(10, 1), len(profiles), axis=1)
+    return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in (d, d_nom, sigma, eta)))
+
+
+StepFn = Callable[..., tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]
+
+
+def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.float64, unroll: int = 1) -> StepFn:
+    """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
+
+    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers) ->
+    (eta_next, hat_next, x_next, u (unroll, 2, B), loss_terms (3,) summed over the batch and the steps)``
+    with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those steps.
+
+    With ``compile`` the whole step, the equilibrium layer's forward and
+    backward recursions included, is ``torch.compile``-d into fused kernels
+    (the per-op overhead of ~200 tiny ops per step dominates otherwise);
+    ``unroll`` steps per call share one call's overhead.
+    Feature-major rows are contiguous, so the fused loops vectorise over the
+    batch. Same equations either way.
+    """
+    p = cfg.drive
+    col = {"dtype": dtype}
+    base = torch.tensor(state_base(cfg), **col)[:, None]
+    s_scale = torch.tensor([1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g], **col)[:, None]
+    m_scale = torch.tensor([1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max],
+                           **col)[:, None]
+    equilibrium = Equilibrium()
+
+    def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
+            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
+        meas = torch.cat([eta[1:4], d_t[1:3]], dim=0)  # v_dc, i_a, i_b, v_a, v_b
+        ren_in = torch.cat([(eta - hat) / base, sig_t * meas * s_scale], dim=0)
+        x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, equilibrium)
+        mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
+        u = y * mlp_forward(list(mlp_layers), mlp_in)
+        # plant and internal model in one batched call: same state and u, real vs nominal grid
+        both = torch_step(torch.cat([eta, eta], 1).T, torch.cat([u, u], 1).T, torch.cat([d_t, dn_t], 1).T, cfg).T
+        eta_next, hat_next = both.chunk(2, dim=1)
+        terms = stage_terms(eta_next[1], norm2(TORCH, eta_next[2], eta_next[3]), cfg, TORCH)
+        return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
+
+    def step(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
+             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
+        us, total = [], 0.0
+        for k in range(unroll):
+            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers)
+            us.append(u)
+            total = total + terms
+        return eta, hat, x, torch.stack(us), total
+
+    return torch.compile(step, dynamic=False, fullgraph=True) if compile else step
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Result of :func:`rollout`: ``loss_terms`` (3,) means over steps 1..T and samples
+    (nominal, v_dc barrier, |i_g| barrier); ``eta`` (T+1, B, 10) and ``u`` (T, B, 2) when kept."""
+
+    loss_terms: Tensor
+    eta: Tensor | None = None
+    u: Tensor | None = None
+
+    @property
+    def loss(self) -> Tensor:
+        return self.loss_terms.sum()
+
+
+def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: bool = False) -> Rollout:
+    """Simulate the closed loop with rPB over the batch (BPTT-ready when grad is enabled).
+
+    ``step`` comes from :func:`make_step` with the same ``unroll``, which must
+    divide the horizon. The REN's derived matrices are built once here, not
+    per step. Python's cyclic garbage collector is paused meanwhile: its
+    passes over the growing autograd graph doubled the forward time, and the
+    graph holds no cycles for it to free.
+    """
+    T, _, B = batch.d.shape
+    if T % unroll:
+        raise ValueError(f"the horizon {T} is not a multiple of unroll = {unroll}")
+    mats = model.ren.matrices().as_tuple()
+    layers = tuple(model.mlp.params())
+    eta = hat = batch.eta0
+    x = eta.new_zeros(model.ren.n_states, B)
+    if torch.is_grad_enabled():
+        # inputs that require grad from the first call on: a compiled step then sees one
+        # kind of input at every call and compiles one graph, not two (the extra grads are tiny)
+        eta, hat, x = (v.clone().requires_grad_() for v in (eta, hat, x))
+    total = eta.new_zeros(3)
+    etas, us = [eta], []
+    gc_was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for t in range(0, T, unroll):
+            sl = slice(t, t + unroll)
+            eta, hat, x, u, terms = step(eta, hat, x, batch.d[sl], batch.d_nom[sl], batch.sigma[sl], mats, layers)
+            total = total + terms
+            if keep:
+                etas.append(eta)
+                us.append(u)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+    res = total / (T * B)
+    if keep:
+        if unroll != 1:
+            raise ValueError("keep=True needs unroll = 1 (the intermediate states of a call are not returned)")
+        return Rollout(res, torch.stack(etas).transpose(1, 2), torch.cat(us).transpose(1, 2))
+    return Rollout(res)

@@ -1,0 +1,85 @@
+"""Checkpoints: round trip, and clear errors for other dimensions, another config, corrupt files."""
+
+import json
+
+import pytest
+import torch
+
+from ocp.params import Config, ConfigError, DriveParams, RenParams
+from rpb import checkpoint
+from rpb.export import SHIPPED
+from rpb.imc import RpbModel
+
+SMALL = Config(rpb=RenParams(n_states=4, n_neurons=3))
+
+
+@pytest.fixture()
+def saved(tmp_path):
+    model = RpbModel(SMALL, seed=3)
+    return checkpoint.save(tmp_path / "m.safetensors", SMALL, model, {"epoch": 7}), model
+
+
+def test_round_trip(saved):
+    path, model = saved
+    loaded = checkpoint.load_model(path, SMALL)
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    meta = checkpoint.load(path, SMALL).meta
+    assert meta["dims"]["n_states"] == 4 and meta["info"]["epoch"] == 7
+    assert meta["version"] and meta["train_seed"] == "0" and meta["scenario_seed"] == "0"
+
+
+def test_other_dimensions_are_named(saved):
+    path, _ = saved
+    with pytest.raises(ConfigError, match=r"n_states: 4 in the checkpoint, 22 in the config"):
+        checkpoint.load_model(path, Config(rpb=RenParams(n_neurons=3)))
+
+
+def test_other_config_is_named(saved):
+    path, _ = saved
+    other = SMALL.replace(drive=DriveParams(C=5e-3))
+    with pytest.raises(ConfigError, match=r"drive\.C = 0\.004 in the checkpoint, 0\.005 in the config"):
+        checkpoint.load_model(path, other)
+
+
+def test_corrupt_and_foreign_files(tmp_path, saved):
+    path, _ = saved
+    data = path.read_bytes()
+    bad = tmp_path / "truncated.safetensors"
+    bad.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupt or not a safetensors file"):
+        checkpoint.load_model(bad, SMALL)
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00" * 64)
+    with pytest.raises(ValueError, match="corrupt or not a safetensors file"):
+        checkpoint.load_model(junk, SMALL)
+    from safetensors.torch import save_file
+
+    foreign = tmp_path / "foreign.safetensors"
+    save_file({"a": torch.zeros(2)}, str(foreign))
+    with pytest.raises(ValueError, match="not an afe-rpb checkpoint"):
+        checkpoint.load_model(foreign, SMALL)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        checkpoint.load_model(tmp_path / "nope.safetensors", SMALL)
+
+
+def test_tampered_tensor_shape_is_named(tmp_path, saved):
+    path, _ = saved
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    tensors["model.ren.Y"] = torch.zeros(5, 5, dtype=torch.float64)
+    out = tmp_path / "tampered.safetensors"
+    save_file(tensors, str(out), metadata=meta)
+    with pytest.raises(ValueError, match=r"ren\.Y.*\(5, 5\).*\(4, 4\)"):
+        checkpoint.load_model(out, SMALL)
+
+
+def test_shipped_checkpoint_matches_the_paper_preset():
+    ckpt = checkpoint.load(SHIPPED, Config())
+    assert ckpt.meta["dims"] == checkpoint.dims(Config())
+    info = json.loads((SHIPPED.with_suffix(".json")).read_text())
+    assert info["command"].startswith("afe train")

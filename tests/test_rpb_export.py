@@ -1,0 +1,26 @@
+"""The CasADi rebuild gives the torch controller's u and trajectory to 1e-9 relative (float64)."""
+
+import numpy as np
+import torch
+
+from ocp.params import Config, RenParams
+from ocp.scenarios import phase_drop
+from rpb.export import run_rpb
+from rpb.imc import RpbModel, make_batch, make_step, rollout
+
+
+def test_torch_and_casadi_agree_over_a_fault(eta0):
+    cfg = Config(rpb=RenParams(init_std=0.3))  # default dimensions, weights large enough to act strongly
+    model = RpbModel(cfg, seed=1)
+    prof = phase_drop(600, 100, 400, 0.8)
+    with torch.no_grad():
+        r = rollout(model, make_batch(cfg, [prof], eta0), make_step(cfg), keep=True)
+    res = run_rpb(cfg, prof, eta0, model=model)
+    u_t, eta_t = r.u[:, 0].numpy(), r.eta[:, 0].numpy()
+    assert np.abs(u_t).max() > 0.05  # the controller does act
+    scale_u = np.abs(u_t).max()
+    assert np.abs(res["u"] - u_t).max() <= 1e-9 * scale_u
+    scale_eta = np.maximum(np.abs(eta_t).max(axis=0), 1e-6)
+    assert np.all(np.abs(res["eta"] - eta_t).max(axis=0) <= 1e-9 * scale_eta)
+    assert res["signals"].shape[0] == 600 and res["step_time"].shape == (600,)
+    assert np.all(res["step_time"] > 0)

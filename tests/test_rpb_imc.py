@@ -1,0 +1,73 @@
+"""The IMC loop: window, zero action in nominal operation, decay after a fault (torch and CasADi)."""
+
+import numpy as np
+import pytest
+import torch
+
+from afe.controllers import run_base
+from ocp.params import Config, RenParams
+from ocp.scenarios import balanced, disturbance, phase_drop
+from rpb.export import SHIPPED, run_rpb
+from rpb.imc import RpbModel, make_batch, make_step, rollout, window
+
+
+@pytest.fixture(scope="module")
+def active_cfg():
+    """Large initial weights, so that an untrained controller acts strongly."""
+    return Config(rpb=RenParams(n_states=6, n_neurons=5, init_std=0.5))
+
+
+def test_window_opens_with_the_fault_and_closes_at_a_zero_crossing(cfg):
+    prof = phase_drop(2000, 300, 1517, 0.5)
+    v = disturbance(prof, cfg.drive)[:, 1:]
+    sig = window(v, cfg)
+    on = np.flatnonzero(sig)
+    assert on[0] == 300 and np.all(np.diff(on) == 1)  # one contiguous window, from the onset
+    end = on[-1] + 1
+    assert 1517 <= end <= 1517 + cfg.rpb.hold_max
+    assert np.sign(v[end, 1]) != np.sign(v[end - 1, 1])  # it closes at a zero crossing of v_beta
+    assert np.all(window(disturbance(balanced(500), cfg.drive)[:, 1:], cfg) == 0)
+    assert np.array_equal(window(v[:1000], cfg), sig[:1000])  # causal
+
+
+def test_window_is_held_at_most_hold_max(cfg):
+    c = cfg.replace(rpb=RenParams(hold_max=5))
+    prof = phase_drop(600, 100, 301, 0.5)
+    sig = window(disturbance(prof, c.drive)[:, 1:], c)
+    assert np.flatnonzero(sig)[-1] <= 300 + 5
+
+
+def test_nominal_operation_rpb_is_exactly_inactive(active_cfg, eta0):
+    cfg = active_cfg
+    model = RpbModel(cfg, seed=0)
+    prof = balanced(400)
+    batch = make_batch(cfg, [prof], eta0)
+    with torch.no_grad():
+        r = rollout(model, batch, make_step(cfg), keep=True)
+    assert torch.all(r.u == 0)
+    res = run_rpb(cfg, prof, eta0, model=model)
+    base = run_base(cfg, prof, eta0)
+    assert np.all(res["u"] == 0) and np.all(res["sigma"] == 0)
+    np.testing.assert_array_equal(res["eta"], base["eta"])  # tracks exactly like the base controller
+    np.testing.assert_array_equal(r.eta[:, 0].numpy(), base["eta"])  # the torch path too
+
+
+def test_after_a_fault_u_decays_and_the_trajectory_rejoins_the_base(cfg, eta0):
+    """The shipped controller, Delta = 1 fault: residual 100 ms (400 steps) after the window closes."""
+    prof = phase_drop(3000, 300, 1517, 1.0)
+    res = run_rpb(cfg, prof, eta0)
+    base = run_base(cfg, prof, eta0)
+    close = int(np.flatnonzero(res["sigma"])[-1]) + 1
+    assert np.abs(res["u"][:1517]).max() > 1e-2  # it did act during the fault
+    t = close + 400
+    u_res = np.abs(res["u"][t:]).max()
+    v_res = np.abs(res["eta"][t:, 1] - base["eta"][t:, 1]).max() / cfg.drive.v_ref
+    i_res = np.abs(res["eta"][t:, 2:4] - base["eta"][t:, 2:4]).max() / cfg.drive.i_max
+    assert u_res < 1e-3, u_res
+    assert v_res < 1e-3 and i_res < 1e-2, (v_res, i_res)
+    # and it keeps decaying: the tail is much smaller than the residual at 100 ms
+    assert np.abs(res["u"][-100:]).max() < 0.1 * max(u_res, 1e-12) + 1e-12
+
+
+def test_shipped_checkpoint_exists():
+    assert SHIPPED.exists(), f"the shipped controller {SHIPPED} is missing"

@@ -1,0 +1,93 @@
+"""M_2 and M_inf: the REN's certificate, contraction, decay, the exact equilibrium layer; the MLP's bound."""
+
+import numpy as np
+import pytest
+import torch
+
+from rpb.mlp import BoundedMLP
+from rpb.ren import ContractingREN, Equilibrium, ren_step
+
+
+def make_ren(seed, n=6, q=5, n_in=3, n_out=2, std=0.5):
+    return ContractingREN(n_in, n_out, n, q, 1e-3, std, torch.Generator().manual_seed(seed))
+
+
+def contraction_lmi(ren):
+    """The contraction LMI of Revay et al. (2023), eq. (23), assembled from the derived matrices."""
+    b = ren.lmi_blocks()
+    E, F, B1, P, C1, lam, D11 = (b[k] for k in ("E", "F", "B1", "P", "C1", "Lambda", "D11"))
+    W = 2 * torch.diag(lam) - D11 - D11.T
+    return torch.cat([torch.cat([E + E.T - P, -C1.T, F.T], 1),
+                      torch.cat([-C1, W, B1.T], 1),
+                      torch.cat([F, B1, P], 1)], 0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+@pytest.mark.parametrize("dims", [(6, 5), (22, 22), (3, 8)])
+def test_lmi_holds_for_random_parameters(seed, dims):
+    ren = make_ren(seed, *dims, std=1.0)
+    with torch.no_grad():
+        M = contraction_lmi(ren)
+        assert torch.allclose(M, ren.lmi_blocks()["H"], atol=1e-12)
+        assert torch.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
+        D11 = ren.lmi_blocks()["D11"]
+        assert torch.all(torch.triu(D11) == 0)  # strictly lower: the equilibrium layer is explicit
+        assert torch.all(ren.lmi_blocks()["Lambda"] > 0)
+
+
+def rollout_ren(ren, x0, u):
+    m = ren.matrices()
+    eq = Equilibrium()
+    x, ys = x0, []
+    for t in range(u.shape[0]):
+        x, y = ren_step(m, x, u[t], eq)
+        ys.append(y)
+    return x, torch.stack(ys)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_trajectories_from_different_states_converge(seed):
+    ren = make_ren(seed)
+    g = torch.Generator().manual_seed(100 + seed)
+    u = torch.randn(400, 3, 1, generator=g, dtype=torch.float64)
+    x0 = 3.0 * torch.randn(6, 2, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        xs, ys = rollout_ren(ren, x0, u.expand(-1, -1, 2).contiguous())
+    gap0 = (x0[:, 0] - x0[:, 1]).norm()
+    assert (xs[:, 0] - xs[:, 1]).norm() < 1e-6 * gap0
+    assert (ys[-1, :, 0] - ys[-1, :, 1]).abs().max() < 1e-6
+
+
+def test_zero_input_output_decays():
+    ren = make_ren(7)
+    x0 = 5.0 * torch.randn(6, 4, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    with torch.no_grad():
+        x, ys = rollout_ren(ren, x0, torch.zeros(400, 3, 4, dtype=torch.float64))
+    assert ys[0].abs().max() > 1e-2
+    assert ys[-1].abs().max() < 1e-8 and x.abs().max() < 1e-8
+
+
+def test_zero_state_zero_input_gives_exact_zero():
+    ren = make_ren(3)
+    with torch.no_grad():
+        x, ys = rollout_ren(ren, torch.zeros(6, 2, dtype=torch.float64), torch.zeros(5, 3, 2, dtype=torch.float64))
+    assert torch.all(ys == 0) and torch.all(x == 0)
+
+
+def test_equilibrium_exact_and_gradient():
+    g = torch.Generator().manual_seed(0)
+    b = torch.randn(7, 4, generator=g, dtype=torch.float64, requires_grad=True)
+    D = torch.randn(7, 7, generator=g, dtype=torch.float64, requires_grad=True)
+    eq = Equilibrium()
+    w = eq(b, torch.tril(D, -1))
+    assert (w - torch.tanh(b + torch.tril(D, -1) @ w)).abs().max() < 1e-15
+    assert torch.autograd.gradcheck(lambda b, D: eq(b, torch.tril(D, -1)), (b, D))
+
+
+def test_mlp_output_bounded_by_construction():
+    mlp = BoundedMLP((6, 10, 10, 2), 50.0, torch.Generator().manual_seed(0))
+    z = 1e6 * torch.randn(6, 1000, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    with torch.no_grad():
+        out = mlp(z)
+    assert out.shape == (2, 1000)
+    assert np.all(np.abs(out.numpy()) <= 1.0)

@@ -1,0 +1,69 @@
+"""Training: a resumed run equals the uninterrupted one bit for bit; NaN stops with the epoch named; CLI."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import rpb.train as train_mod
+from afe.cli import main
+from ocp.params import Config
+from rpb.imc import Rollout
+
+TINY = {
+    "scenarios": {"n_train": 4, "n_heldout": 2, "fault_start": 10, "fault_length": 40, "fault_jitter": 8,
+                  "horizon": 64},
+    "rpb": {"n_states": 4, "n_neurons": 4},
+    "train": {"epochs": 3, "batch": 2, "checkpoint_every": 1, "n_val": 2},
+}
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return Config.from_dict(TINY)
+
+
+def test_resume_gives_the_uninterrupted_run(tiny, tmp_path):
+    full = train_mod.train(tiny, tmp_path / "full", compile=False, progress=False)
+    train_mod.train(tiny, tmp_path / "cut", epochs=2, compile=False, progress=False)  # "killed" after epoch 2
+    resumed = train_mod.train(tiny, tmp_path / "cut", resume=True, compile=False, progress=False)
+    assert resumed.history == full.history
+    for name in ("last.safetensors", "best.safetensors"):
+        a, b = load_file(str(tmp_path / "full" / name)), load_file(str(tmp_path / "cut" / name))
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a), name
+    assert full.history[-1]["v"] < full.history[0]["v"]  # it learns
+
+
+def test_nan_loss_stops_naming_the_epoch(tiny, tmp_path, monkeypatch):
+    real = train_mod.rollout
+    calls = {"n": 0}
+
+    def poisoned(model, batch, step, unroll=1, keep=False):
+        res = real(model, batch, step, unroll, keep)
+        calls["n"] += 1
+        if torch.is_grad_enabled() and calls["n"] > 3:  # epoch 2, second mini-batch
+            return Rollout(res.loss_terms * float("nan"))
+        return res
+
+    monkeypatch.setattr(train_mod, "rollout", poisoned)
+    with pytest.raises(train_mod.DivergedError, match="became nan at epoch 2"):
+        train_mod.train(tiny, tmp_path / "nan", compile=False, progress=False)
+
+
+def test_cli_refuses_to_overwrite_and_resume_needs_more_epochs(tmp_path, capsys):
+    cfg_file = tmp_path / "tiny.toml"
+    lines = []
+    for sec, table in TINY.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {v}" for k, v in table.items()]
+    cfg_file.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "last.safetensors").write_bytes(b"x")
+    assert main(["train", "--config", str(cfg_file), "--out", str(out), "--epochs", "1", "--no-progress"]) == 2
+    assert "use --resume" in capsys.readouterr().err
+    assert main(["train", "--config", str(cfg_file), "--out", str(out), "--resume", "--no-progress"]) == 2
+    assert "corrupt" in capsys.readouterr().err
+    assert Path(out / "last.safetensors").read_bytes() == b"x"
