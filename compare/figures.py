@@ -155,12 +155,21 @@ def fig_bound_traces(trajs: Trajs, cfg: Config, path: Path) -> Path:
         axes[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.6, label=name, **_style(name))
     axes[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12)
     axes[1].axhline(p.i_max, color="r", ls="--", lw=0.8, label="i_max")
-    axes[0].set_ylabel("v_dc [V]")
-    axes[1].set(ylabel="|i_g| [A]", xlabel="t [s]")
+    # fixed ranges, so that one controller's blow-up does not flatten the others
+    _clip(axes[0], 0.9 * p.v_ref, 1.06 * p.v_ref, "v_dc [V]")
+    _clip(axes[1], 0.0, 1.5 * p.i_max, "|i_g| [A]")
+    axes[1].set_xlabel("t [s]")
     for ax in axes:
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
+
+
+def _clip(ax: plt.Axes, lo: float, hi: float, label: str) -> None:
+    """Fix the y range to ``[lo, hi]`` and say so in the label when a line leaves it."""
+    data_lo, data_hi = ax.dataLim.y0, ax.dataLim.y1
+    ax.set_ylim(lo, hi)
+    ax.set_ylabel(label + (" (clipped)" if data_lo < lo or data_hi > hi else ""))
 
 
 def fig_cost_distribution(costs: dict[str, np.ndarray], path: Path, floor: float = 1e-6) -> Path:

@@ -389,6 +389,11 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
                "The bound is the cost of the optimal offset `u` (the input rPB acts on) replayed on the exact "
                "closed loop. Where it is near zero the ratios are large whatever the controller; the costs "
                "themselves are in the tables above and in `metrics.csv`.\n", _ratio_table(records, ratios), ""]
+        below = sorted({f"{c} on {s}" for c, r in ratios.items() for s, v in r.items() if v < 1.0})
+        if below:
+            md += [f"A ratio below 1 ({', '.join(below)}) means that the bound is not the global optimum there: "
+                   "the OCP is a non-convex NLP and Ipopt returns a local solution to a tolerance, so it is an "
+                   "upper estimate of the best achievable cost rather than a certified lower bound.\n"]
     md += ["## Figures\n"]
     md += [f"### {cap}\n\n![{cap}]({p.relative_to(out).as_posix()})\n" for cap, p in figs]
     md += ["## Scenarios\n", _md_table(["family", "scenarios", "example"], meta.get("scenarios", [])), "",
