@@ -37,14 +37,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="worker processes, 1 runs in this process (default: the number of CPUs)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
+    p.add_argument("--checkpoint", metavar="FILE", type=Path, help="rPB checkpoint (default: the shipped one)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="reports")
     p.set_defaults(func=run)
 
 
-def _controllers(spec: str | None) -> tuple[list[str], list[str]]:
+def _controllers(spec: str | None, checkpoint: Path | None) -> tuple[list[str], list[str]]:
     """Chosen controllers and notes on those left out."""
-    status = available_controllers()
+    status = available_controllers(checkpoint)
     if spec is None:
         return [c for c, s in status.items() if s == "ok"], \
             [f"`{c}` is not in this run: {s}" for c, s in status.items() if s != "ok"]
@@ -82,12 +83,13 @@ def _scenario_rows(cfg: Config, tasks: list[Task]) -> list[list[Any]]:
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cfg = config_from(args)
-    controllers, notes = _controllers(args.controllers)
+    controllers, notes = _controllers(args.controllers, args.checkpoint)
     if "base" not in controllers:
         raise ValueError("the base controller is needed (residuals, claims); add it to --controllers")
     tasks = _tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
     out = Path(args.out)
-    folder = RunFolder(out, run_key(cfg))
+    options = {"rpb": {"checkpoint": str(args.checkpoint)}} if args.checkpoint else {}
+    folder = RunFolder(out, run_key(cfg, [args.checkpoint] if args.checkpoint else []))
     target = out
     if not args.force and any((out / f).exists() for f in REPORT_FILES):
         target = folder.path
@@ -95,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
               "(use --force to replace it)", file=sys.stderr)
     resumed = sum(folder.done(t) for t in tasks)
     records = run_suite(cfg, tasks, folder, workers=args.workers, scheduler=args.scheduler,
-                        progress=not args.no_progress)
+                        progress=not args.no_progress, options=options)
     trajs: dict[str, dict] = {}
     for t in tasks:
         if t.scenario.name in TRAJ_SCENARIOS:
@@ -114,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
     notes.append("Residuals compare each run with the base controller's run on the same scenario; "
                  "`residual_v_dc` is the largest difference over the last grid period of the horizon.")
     command = (f"afe compare --controllers {','.join(controllers)} --scenarios {args.scenarios} "
-               f"--costly-scenarios {args.costly_scenarios}")
+               f"--costly-scenarios {args.costly_scenarios}"
+               + (f" --checkpoint {args.checkpoint}" if args.checkpoint else ""))
     meta = {"command": command,
             "run_time_s": 0.0, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.workers} workers"
             + (f", Dask {args.scheduler}" if args.scheduler else ""),

@@ -61,8 +61,12 @@ class Task:
         return f"{self.controller}__{self.scenario.name}"
 
 
-def available_controllers() -> dict[str, str]:
-    """Every controller of the suite that can be imported now, with why the others cannot."""
+def available_controllers(checkpoint: Path | None = None) -> dict[str, str]:
+    """Every controller of the suite that can run now (``"ok"``), with why the others cannot.
+
+    A runner whose module ships a checkpoint (``SHIPPED``) needs that file, or
+    ``checkpoint`` when one is given.
+    """
     status = {}
     for name in (*CONTROLLERS, OCP):
         try:
@@ -70,8 +74,9 @@ def available_controllers() -> dict[str, str]:
                 importlib.import_module("ocp.bounds").bound_profiles
             else:
                 shipped = getattr(importlib.import_module(get_runner(name).__module__), "SHIPPED", None)
-                if shipped is not None and not Path(shipped).exists():
-                    raise FileNotFoundError(f"its shipped checkpoint {shipped} is missing")
+                needed = checkpoint if checkpoint is not None and shipped is not None else shipped
+                if needed is not None and not Path(needed).exists():
+                    raise FileNotFoundError(f"its checkpoint {needed} is missing")
             status[name] = "ok"
         except (ImportError, AttributeError, FileNotFoundError) as exc:
             status[name] = f"not available ({exc})"
@@ -88,13 +93,13 @@ def _code_files(root: Path) -> Iterator[Path]:
         yield root / "compare" / name
 
 
-def run_key(cfg: Config) -> str:
-    """Hash of the configuration and of the code the results depend on (16 hex digits)."""
+def run_key(cfg: Config, extra: Iterable[Path] = ()) -> str:
+    """Hash (16 hex digits) of the configuration, the code the results depend on and ``extra`` files."""
     root = Path(__file__).resolve().parent.parent
     h = hashlib.sha256(config_hash(cfg, tuple(cfg.to_dict())).encode())
-    for p in _code_files(root):
+    for p in (*_code_files(root), *(Path(e).resolve() for e in extra)):
         if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
+            h.update(str(p.relative_to(root) if p.is_relative_to(root) else p).encode())
             h.update(p.read_bytes())
     return h.hexdigest()[:16]
 
@@ -167,9 +172,11 @@ def _base_trajectory(cfg: Config, sc: Scenario) -> tuple[np.ndarray, dict[str, n
     return eta0, run_base(cfg, sc.profile, eta0, plant_cfg=plant)
 
 
-def run_task(cfg: Config, task: Task) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None
+             ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """Simulate one closed-loop controller on one scenario; ``(record, trajectory)``.
 
+    ``options`` go to the controller's runner (e.g. ``checkpoint`` for rPB).
     The trajectory comes back only for the scenarios of :data:`TRAJ_SCENARIOS`.
     The controller knows ``cfg``; the plant is the scenario's (model mismatch).
     The initial state is the plant's own operating point. Metrics use the
@@ -183,7 +190,7 @@ def run_task(cfg: Config, task: Task) -> tuple[dict[str, Any], dict[str, np.ndar
         traj = base
     else:
         t0 = time.perf_counter()
-        traj = get_runner(task.controller)(cfg, sc.profile, eta0, plant_cfg=plant)
+        traj = get_runner(task.controller)(cfg, sc.profile, eta0, plant_cfg=plant, **(options or {}))
     wall = time.perf_counter() - t0
     metrics = scenario_metrics(traj, plant or cfg, sc.fault, base, sc.settled_after)
     return _record(task, metrics, wall), traj if sc.name in TRAJ_SCENARIOS else None
@@ -218,24 +225,25 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
         yield task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None
 
 
-def _executor_results(cfg: Config, tasks: list[Task], workers: int,
-                      scheduler: str | None) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
+def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
+                      options: dict[str, dict[str, Any]]
+                      ) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
     """Results of :func:`run_task` in completion order: in process, in a process pool or on Dask."""
     if scheduler:
         from distributed import Client, as_completed
 
         with Client(scheduler) as client:
-            futures = [client.submit(run_task, cfg, t, pure=False) for t in tasks]
+            futures = [client.submit(run_task, cfg, t, options.get(t.controller), pure=False) for t in tasks]
             for fut in as_completed(futures):
                 yield fut.result()
         return
     if workers <= 1:
         for t in tasks:
-            yield run_task(cfg, t)
+            yield run_task(cfg, t, options.get(t.controller))
         return
     # spawn, not fork: the workers load torch and OpenMP runtimes that do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending: set[Future] = {pool.submit(run_task, cfg, t) for t in tasks}
+        pending: set[Future] = {pool.submit(run_task, cfg, t, options.get(t.controller)) for t in tasks}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -247,13 +255,16 @@ def _executor_results(cfg: Config, tasks: list[Task], workers: int,
 
 
 def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers: int = 1,
-              scheduler: str | None = None, progress: bool = True) -> list[dict[str, Any]]:
+              scheduler: str | None = None, progress: bool = True,
+              options: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Run every task not already in ``folder`` and return the records of all, in task order.
 
     Each result is written as it completes, so a stopped suite keeps its
     finished runs and the next call resumes. ``workers`` processes (1: in this
     process) or the Dask scheduler at ``scheduler`` run the closed-loop
     controllers; the OCP bounds use the same through :mod:`ocp.bounds`.
+    ``options[controller]`` are keyword arguments of that controller's runner;
+    they must be part of the folder's key (see :func:`run_key`).
     """
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
@@ -261,7 +272,7 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     closed = sorted((t for t in todo if t.controller != OCP), key=lambda t: t.controller not in COSTLY)
     by_stem = {t.stem: t for t in todo}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
-        for record, traj in _executor_results(cfg, closed, workers, scheduler):
+        for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}):
             task = by_stem[f"{record['controller']}__{record['scenario']}"]
             folder.write(task, record, traj)
             bar.update()

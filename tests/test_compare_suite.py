@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ def _csv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(fh))
 
 
-def _check_numbers(out: Path, cfg_path: Path, controllers: list[str]) -> None:
+def _check_numbers(out: Path, cfg_path: Path, controllers: list[str],
+                   options: dict[str, dict[str, Any]] | None = None) -> None:
     """Every CSV row equals trajectory_metrics of the same run, redone here."""
     cfg = load_config(cfg_path)
     rows = _csv(out / "metrics.csv")
@@ -42,7 +44,8 @@ def _check_numbers(out: Path, cfg_path: Path, controllers: list[str]) -> None:
     scen = {s.name: s for s in select(cfg, ["heldout:0-2"])}
     for r in rows:
         sc = scen[r["scenario"]]
-        traj = get_runner(r["controller"])(cfg, sc.profile, operating_point(cfg))
+        traj = get_runner(r["controller"])(cfg, sc.profile, operating_point(cfg),
+                                           **(options or {}).get(r["controller"], {}))
         for k, v in trajectory_metrics(traj, cfg).items():
             assert float(r[k]) == pytest.approx(v, rel=1e-9, abs=1e-12), (r["controller"], r["scenario"], k)
         if r["controller"] == "base":
@@ -73,17 +76,18 @@ def test_compare_base_end_to_end(tmp_path: Path, short_cfg: Path, capsys: pytest
 
 
 def test_compare_two_controllers_end_to_end(tmp_path: Path, short_cfg: Path) -> None:
-    status = available_controllers()
-    second = next((c for c in ("rpb", "mpc") if status[c] == "ok"), None)
-    if second is None:
-        pytest.skip("neither rpb nor mpc is available yet")
+    """base and rPB; rPB with a freshly initialised checkpoint, so the test does not wait for training."""
+    checkpoint = pytest.importorskip("rpb.checkpoint")
+    imc = pytest.importorskip("rpb.imc")
+    cfg = load_config(short_cfg)
+    ckpt = checkpoint.save(tmp_path / "init.safetensors", cfg, imc.RpbModel(cfg, seed=0))
     out = tmp_path / "rep"
-    assert main(["compare", "--config", str(short_cfg), "--controllers", f"base,{second}",
-                 "--scenarios", "heldout:0-2", "--costly-scenarios", "heldout:0-2", "--workers", "1",
-                 "--out", str(out), "--no-progress"]) == 0
-    _check_numbers(out, short_cfg, ["base", second])
+    assert main(["compare", "--config", str(short_cfg), "--controllers", "base,rpb", "--checkpoint", str(ckpt),
+                 "--scenarios", "heldout:0-2", "--workers", "1", "--out", str(out), "--no-progress"]) == 0
+    _check_numbers(out, short_cfg, ["base", "rpb"], {"rpb": {"checkpoint": ckpt}})
     rows = _csv(out / "metrics.csv")
-    assert all(float(r["step_time_median"]) > 0 for r in rows if r["controller"] == second)
+    assert all(float(r["step_time_median"]) > 0 for r in rows if r["controller"] == "rpb")
+    assert all(float(r["residual_v_dc_peak"]) > 0 for r in rows if r["controller"] == "rpb")
 
 
 def test_stopped_suite_keeps_results_and_resumes(tmp_path: Path, short_cfg: Path) -> None:
