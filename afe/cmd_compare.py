@@ -80,10 +80,24 @@ def _scenario_rows(cfg: Config, tasks: list[Task]) -> list[list[Any]]:
     return rows
 
 
+def _notes(controllers: list[str], args: argparse.Namespace) -> list[str]:
+    """What a reader needs to know about this run's choices."""
+    costly = [c for c in controllers if c in COSTLY]
+    return [f"Controllers: {', '.join(controllers)}. "
+            f"{', '.join(costly) if costly else 'The costly controllers (' + ', '.join(COSTLY) + ')'} run on "
+            f"`{args.costly_scenarios}` only: a run of theirs costs minutes, and this default keeps the whole "
+            f"suite within 10 minutes on 2 cores. The others run on `{args.scenarios}`.",
+            "Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
+            "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
+            "is not computed for them.",
+            "Residuals compare each run with the base controller's run on the same scenario; "
+            "`residual_v_dc` is the largest difference over the last grid period of the horizon."]
+
+
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cfg = config_from(args)
-    controllers, notes = _controllers(args.controllers, args.checkpoint)
+    controllers, missing = _controllers(args.controllers, args.checkpoint)
     if "base" not in controllers:
         raise ValueError("the base controller is needed (residuals, claims); add it to --controllers")
     tasks = _tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
@@ -104,26 +118,14 @@ def run(args: argparse.Namespace) -> int:
             tr = folder.trajectory(t)
             if tr is not None:
                 trajs.setdefault(t.scenario.name, {})[t.controller] = tr
-    costly_here = [c for c in controllers if c in COSTLY]
-    notes = [f"Controllers: {', '.join(controllers)}. "
-             f"{', '.join(costly_here) or 'The costly controllers (' + ', '.join(COSTLY) + ')'} "
-             f"run on `{args.costly_scenarios}` only (their cost per run is high; the default keeps the "
-             "whole suite under 10 minutes on 2 cores); the others on "
-             f"`{args.scenarios}`."] + notes
-    notes.append("Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
-                 "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
-                 "is not computed for them.")
-    notes.append("Residuals compare each run with the base controller's run on the same scenario; "
-                 "`residual_v_dc` is the largest difference over the last grid period of the horizon.")
     command = (f"afe compare --controllers {','.join(controllers)} --scenarios {args.scenarios} "
                f"--costly-scenarios {args.costly_scenarios}"
                + (f" --checkpoint {args.checkpoint}" if args.checkpoint else ""))
-    meta = {"command": command,
-            "run_time_s": 0.0, "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.workers} workers"
+    meta = {"command": command, "run_time_s": time.perf_counter() - t0,
+            "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.workers} workers"
             + (f", Dask {args.scheduler}" if args.scheduler else ""),
-            "run_key": folder.key, "computed": len(tasks) - resumed, "resumed": resumed, "notes": notes,
-            "scenarios": _scenario_rows(cfg, tasks)}
-    meta["run_time_s"] = time.perf_counter() - t0
+            "run_key": folder.key, "computed": len(tasks) - resumed, "resumed": resumed,
+            "notes": _notes(controllers, args) + missing, "scenarios": _scenario_rows(cfg, tasks)}
     target.mkdir(parents=True, exist_ok=True)
     paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
     if args.json:
@@ -131,4 +133,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         print((target / "report.md").read_text().split("## First fault")[0])
         print(f"wrote {len(paths)} files under {target} in {time.perf_counter() - t0:.0f} s")
+    failed = [f"{r['controller']} on {r['scenario']}" for r in records if "error" in r]
+    if failed:
+        print(f"afe compare: {len(failed)} runs failed ({', '.join(failed[:5])}...); see the report; "
+              "run again to retry them", file=sys.stderr)
+        return 1
     return 0

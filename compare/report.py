@@ -367,6 +367,11 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
           f"{meta.get('run_time_s', math.nan):.0f} s ({meta.get('machine', '')}). Run folder key "
           f"`{meta.get('run_key', '')}`; {meta.get('computed', 0)} runs computed, {meta.get('resumed', 0)} resumed.\n"]
     md += [f"- {n}" for n in meta.get("notes", [])]
+    errors = [r for r in records if "error" in r]
+    if errors:
+        md += ["", f"**{len(errors)} runs failed** (no metrics; `afe compare` retries them next time):\n",
+               _md_table(["controller", "scenario", "error"],
+                         [[r["controller"], r["scenario"], r["error"][:200]] for r in errors])]
     md += ["", "## Headline: the paper's test profile\n", _headline(records, "test"), "",
            "## First fault of the test profile, every controller and the OCP bound\n",
            f"Steps [0, {test.faults[0].end + FIRST_FAULT_RECOVERY}) of the test profile: the first fault and "

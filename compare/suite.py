@@ -196,6 +196,15 @@ def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None
     return _record(task, metrics, wall), traj if sc.name in TRAJ_SCENARIOS else None
 
 
+def _guarded_task(cfg: Config, task: Task, options: dict[str, Any] | None
+                  ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """:func:`run_task`, with an error turned into a record (``error``: the message) instead of stopping the suite."""
+    try:
+        return run_task(cfg, task, options)
+    except Exception as exc:  # noqa: BLE001 - one broken run must not lose the others
+        return _record(task, {}, math.nan, error=f"{type(exc).__name__}: {exc}"), None
+
+
 def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
                  progress: bool) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
     """The OCP bound of each scenario from :func:`ocp.bounds.bound_profiles` (cached, computed when missing).
@@ -228,22 +237,22 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
 def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
                       options: dict[str, dict[str, Any]]
                       ) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
-    """Results of :func:`run_task` in completion order: in process, in a process pool or on Dask."""
+    """Results of :func:`_guarded_task` in completion order: in process, in a process pool or on Dask."""
     if scheduler:
         from distributed import Client, as_completed
 
         with Client(scheduler) as client:
-            futures = [client.submit(run_task, cfg, t, options.get(t.controller), pure=False) for t in tasks]
+            futures = [client.submit(_guarded_task, cfg, t, options.get(t.controller), pure=False) for t in tasks]
             for fut in as_completed(futures):
                 yield fut.result()
         return
     if workers <= 1:
         for t in tasks:
-            yield run_task(cfg, t, options.get(t.controller))
+            yield _guarded_task(cfg, t, options.get(t.controller))
         return
     # spawn, not fork: the workers load torch and OpenMP runtimes that do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending: set[Future] = {pool.submit(run_task, cfg, t, options.get(t.controller)) for t in tasks}
+        pending: set[Future] = {pool.submit(_guarded_task, cfg, t, options.get(t.controller)) for t in tasks}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -264,20 +273,27 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     process) or the Dask scheduler at ``scheduler`` run the closed-loop
     controllers; the OCP bounds use the same through :mod:`ocp.bounds`.
     ``options[controller]`` are keyword arguments of that controller's runner;
-    they must be part of the folder's key (see :func:`run_key`).
+    they must be part of the folder's key (see :func:`run_key`). A run that
+    raises gives a record with ``error`` and no metrics; it is not stored, so
+    the next call retries it.
     """
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
     # the costly runs first, so that the cheap ones fill the workers while they finish
     closed = sorted((t for t in todo if t.controller != OCP), key=lambda t: t.controller not in COSTLY)
     by_stem = {t.stem: t for t in todo}
+    failed: dict[str, dict[str, Any]] = {}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
         for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}):
             task = by_stem[f"{record['controller']}__{record['scenario']}"]
-            folder.write(task, record, traj)
+            if "error" in record:
+                failed[task.stem] = record
+                bar.write(f"{task.stem}: {record['error']}")
+            else:
+                folder.write(task, record, traj)
             bar.update()
         for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == OCP], workers,
                                                scheduler, progress):
-            folder.write(task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None)
+            folder.write(task, record, traj)
             bar.update()
-    return [folder.read(t) for t in tasks]
+    return [failed[t.stem] if t.stem in failed else folder.read(t) for t in tasks]

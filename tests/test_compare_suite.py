@@ -90,13 +90,14 @@ def test_compare_two_controllers_end_to_end(tmp_path: Path, short_cfg: Path) -> 
     assert all(float(r["residual_v_dc_peak"]) > 0 for r in rows if r["controller"] == "rpb")
 
 
-def test_stopped_suite_keeps_results_and_resumes(tmp_path: Path, short_cfg: Path) -> None:
+def test_failed_run_is_reported_and_the_others_kept(tmp_path: Path, short_cfg: Path) -> None:
     cfg = load_config(short_cfg)
     h = select(cfg, ["heldout:0-2"])
     folder = RunFolder(tmp_path, "k")
     good = [Task("base", h[0]), Task("base", h[1])]
-    with pytest.raises(ValueError, match="unknown controller"):
-        run_suite(cfg, [*good, Task("nope", h[2])], folder, progress=False)
+    bad = Task("nope", h[2])
+    records = run_suite(cfg, [*good, bad], folder, progress=False)
+    assert "unknown controller" in records[2]["error"] and not folder.done(bad)
     assert all(folder.done(t) for t in good)
     stamps = [folder.json_path(t).stat().st_mtime_ns for t in good]
     records = run_suite(cfg, good, folder, progress=False)
