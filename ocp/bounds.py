@@ -30,16 +30,16 @@ import numpy as np
 
 from .closed_loop import simulate
 from .metrics import trajectory_metrics
-from .nlp import build_nlp
+from .nlp import build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
 from .steady_state import cache_dir, operating_point
 
-__all__ = ["FORMULATION", "bound_key", "solve_bound", "bound_profiles", "load_trajectory", "default_cache",
+__all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "bound_profiles", "load_trajectory", "default_cache",
            "timing_summary"]
 
 #: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
-FORMULATION = 1
+FORMULATION = 2
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
 
@@ -61,14 +61,72 @@ def bound_key(cfg: Config, profile: Profile) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:
+    """Step ranges ``[lo, hi)`` solved by the NLP, one per fault or group of faults (``plant`` formulation).
+
+    A fault ``[start, end)`` gets ``[start - ocp.lead, end + ocp.recovery)``, clipped to the
+    horizon; windows closer than ``ocp.recovery`` to each other, to step 0 or to the horizon's end
+    are merged or extended to them. Outside the windows ``u = 0``. The ``closed_loop``
+    formulation, and a profile without faults, solve the whole horizon as one window.
+    """
+    o, steps = cfg.ocp, profile.steps
+    if o.formulation != "plant" or not profile.faults:
+        return [(0, steps)]
+    out: list[list[int]] = []
+    for f in sorted(profile.faults, key=lambda f: f.start):
+        lo, hi = max(f.start - o.lead, 0), min(f.end + o.recovery, steps)
+        lo = 0 if lo < o.recovery else lo
+        if out and lo - out[-1][1] < o.recovery:
+            out[-1][1] = max(out[-1][1], hi)
+        else:
+            out.append([lo, hi])
+    if steps - out[-1][1] < o.recovery:
+        out[-1][1] = steps
+    return [(lo, hi) for lo, hi in out]
+
+
+def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[tuple[int, int]]) -> dict[str, Any]:
+    """Solve each window from the exact replay's state at its start; ``u = 0`` between windows.
+
+    A window that ends before the horizon hands back to the base controller: ``u = 0`` on its last
+    ``ocp.handover`` steps (:meth:`~ocp.nlp.PlantNlp.solve`). Returns the stitched ``u`` (T, 2),
+    ``eta_nlp`` (T+1, 10: the NLP trajectories inside the windows, the exact ``u = 0`` simulation
+    outside), the first unsuccessful Ipopt status (else the last), summed iterations and times.
+    """
+    steps = d.shape[0]
+    u, eta_nlp = np.zeros((steps, 2)), simulate(cfg, eta0, d, with_signals=False)["eta"]
+    status, success, iterations, solve_time, build_time, objective = "", True, 0, 0.0, 0.0, 0.0
+    for lo, hi in windows:
+        start = simulate(cfg, eta0, d[:lo], u[:lo], with_signals=False)["eta"][-1] if lo else eta0
+        nlp = build_nlp(cfg, hi - lo)
+        # only a plant window ends before the horizon (closed_loop solves one whole window)
+        sol = nlp.solve(start, d[lo:hi], handover=cfg.ocp.handover) if hi < steps else nlp.solve(start, d[lo:hi])
+        u[lo:hi] = sol.u
+        eta_nlp[lo:hi + 1] = sol.eta
+        if hi < steps:  # the base controller from the window's end, as the replay will run
+            eta_nlp[hi:] = simulate(cfg, sol.eta[-1], d[hi:], with_signals=False)["eta"]
+        if success:
+            status, success = sol.status, sol.success
+        iterations += sol.iterations
+        solve_time += sol.solve_time
+        build_time += nlp.build_time
+        objective += sol.objective
+    return {"u": u, "eta_nlp": eta_nlp, "status": status, "success": success, "iterations": iterations,
+            "solve_time": solve_time, "build_time": build_time, "objective": objective}
+
+
 def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Solve and replay the bound of one fault (what a worker runs).
+
+    The NLP is solved on the windows of :func:`fault_windows` (``u = 0`` outside them) and the
+    stitched ``u`` is replayed on the exact model over the whole horizon: ``replay_cost`` is the
+    honest cost of that ``u``, whatever the NLP's own trajectory.
 
     Returns
     -------
     record : JSON-able figures (see :func:`bound_profiles`, without ``trajectory``)
     arrays : ``eta`` (T+1, 10), ``u`` (T, 2), ``d`` (T, 3), ``signals`` (T, n) of the exact
-        replay, and ``eta_nlp`` (T+1, 10) of the NLP (smoothed model)
+        replay, and ``eta_nlp`` (T+1, 10) of the NLP
 
     An Ipopt failure is returned in ``record['status']`` (``success`` False) with
     the replay of its last iterate; a Python error gives ``status = 'error: ...'``
@@ -78,9 +136,9 @@ def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str
     try:
         eta0 = operating_point(cfg)
         d = disturbance(profile, cfg.drive)
-        nlp = build_nlp(cfg, profile.steps)
-        sol = nlp.solve(eta0, d)
-        replay = simulate(cfg, eta0, d, sol.u)
+        windows = fault_windows(cfg, profile)
+        sol = _solve_windows(cfg, eta0, d, windows)
+        replay = simulate(cfg, eta0, d, sol["u"])
         base = simulate(cfg, eta0, d, with_signals=False)
     except Exception as exc:  # recorded, so that one bad fault does not stop a set
         record.update(status=f"error: {type(exc).__name__}: {exc}", success=False,
@@ -88,14 +146,15 @@ def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str
         return record, {}
     metrics = trajectory_metrics(replay, cfg)
     base_metrics = trajectory_metrics(base, cfg)
+    nlp_cost = exact_cost(sol["eta_nlp"], cfg)
     record.update(
-        status=sol.status, success=sol.success, iterations=sol.iterations, solve_time=sol.solve_time,
-        build_time=nlp.build_time, formulation=cfg.ocp.formulation, nlp_objective=sol.objective,
-        nlp_cost=sol.cost, replay_cost=metrics["cost"], smoothing_gap=metrics["cost"] - sol.cost,
-        u_max_abs=float(np.abs(sol.u).max()),
-        replay_max_dv_dc=float(np.abs(replay["eta"][:, 1] - sol.eta[:, 1]).max()),
+        status=sol["status"], success=sol["success"], iterations=sol["iterations"], solve_time=sol["solve_time"],
+        build_time=sol["build_time"], formulation=cfg.ocp.formulation, windows=windows,
+        nlp_objective=sol["objective"], nlp_cost=nlp_cost, replay_cost=metrics["cost"],
+        smoothing_gap=metrics["cost"] - nlp_cost, u_max_abs=float(np.abs(sol["u"]).max()),
+        replay_max_dv_dc=float(np.abs(replay["eta"][:, 1] - sol["eta_nlp"][:, 1]).max()),
         base_cost=base_metrics["cost"], metrics=metrics, base_metrics=base_metrics)
-    return record, {**replay, "eta_nlp": sol.eta}
+    return record, {**replay, "eta_nlp": sol["eta_nlp"]}
 
 
 def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:

@@ -9,13 +9,23 @@ as the warm start of the next step. The shaft trajectory ``w``, ``tau_m`` over
 the horizon, which ``u`` cannot change, is predicted by simulating the closed
 loop on the predicted disturbance.
 
-- **causal** (``run_mpc``): the predicted disturbance is the measured ``d_t`` held
-  as it is over the horizon (grid-voltage vector and load frozen in the
-  alpha-beta frame), as the issue specifies for a real drive. Over the default
-  20 steps (a quarter of a grid period) the real vector turns by 90 degrees, so
-  this prediction is poor even without a fault; it is the issue's definition.
+- **causal** (``run_mpc``): the measured grid voltage held as it is over the
+  horizon, as a real drive holds it: constant in its synchronous (PLL) frame,
+  i.e. the measured phasor rotating at the nominal grid frequency,
+  ``v_g(t+k) = Rot(2 pi f h k) v_g(t)``, and the measured load torque held
+  constant. It uses only the present measurement. (Freezing the vector in the
+  alpha-beta frame instead would be wrong by 90 degrees at the end of the
+  default 20-step horizon even without a fault.) During an unbalanced fault the
+  true vector is an ellipse, not a rotating phasor, and the prediction misses
+  the negative-sequence part.
 - **oracle** (``run_mpc_oracle``): the true future ``d_{t..t+N-1}``; past the end
   of the profile the grid continues as the profile's last event leaves it.
+
+The objective adds ``cfg.mpc.u_weight |u_k|^2`` per step (:mod:`ocp.nlp`): the
+spec loss is flat along some directions of ``m`` near rest (the reactive
+current costs nothing while ``|i_g| <= i_max``), and without it the warm-started
+solutions drift along them; with it the MPC returns ``u = 0``, the base
+controller, when nothing is to be gained.
 
 ``step_time`` is the wall time of the controller's computation at each step
 (prediction + Ipopt), which is what a real-time implementation would have to
@@ -35,7 +45,7 @@ from .nlp import PlantNlp, build_nlp
 from .params import Config
 from .scenarios import Profile, disturbance
 
-__all__ = ["run_mpc", "run_mpc_oracle", "mpc_rollout"]
+__all__ = ["held_disturbance", "run_mpc", "run_mpc_oracle", "mpc_rollout"]
 
 _K_TAU = SIGNALS.index("tau_m")
 _K_M = SIGNALS.index("m_a")
@@ -44,9 +54,22 @@ _K_MB = SIGNALS.index("mb_a")
 
 def _mpc_nlp(cfg: Config) -> PlantNlp:
     plant_cfg = cfg.replace(ocp=dataclasses.replace(cfg.ocp, formulation="plant"))
-    nlp = build_nlp(plant_cfg, cfg.mpc.horizon, max_iter=cfg.mpc.max_iter, warm_start=True)
+    nlp = build_nlp(plant_cfg, cfg.mpc.horizon, max_iter=cfg.mpc.max_iter, warm_start=True,
+                    u_weight=cfg.mpc.u_weight)
     assert isinstance(nlp, PlantNlp)
     return nlp
+
+
+def held_disturbance(d_t: np.ndarray, n: int, cfg: Config) -> np.ndarray:
+    """(n, 3) causal prediction from the measurement ``d_t = [tau_l, v_a, v_b]`` (3,).
+
+    The load torque is held; the grid-voltage vector is held in the frame rotating at the
+    nominal grid frequency ``f``: ``v_g(t+k) = Rot(2 pi f h k) v_g(t)``, k = 0..n-1.
+    """
+    p = cfg.drive
+    theta = 2 * np.pi * p.f_grid * p.h * np.arange(n)
+    c, s = np.cos(theta), np.sin(theta)
+    return np.column_stack([np.full(n, d_t[0]), c * d_t[1] - s * d_t[2], s * d_t[1] + c * d_t[2]])
 
 
 def _shift(v: np.ndarray, width: int) -> np.ndarray:
@@ -60,7 +83,7 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
 
     Parameters
     ----------
-    cfg : the model the controller predicts with (``cfg.mpc``: horizon, max_iter)
+    cfg : the model the controller predicts with (``cfg.mpc``: horizon, max_iter, u_weight)
     oracle : predict with the true future disturbance instead of the held measurement
     plant_cfg : the drive it acts on (default ``cfg``)
 
@@ -87,14 +110,15 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
     x_prev = lam_x = lam_g = None
     for t in range(steps):
         t0 = time.perf_counter()
-        d_hat = d_model[t:t + n] if oracle else np.repeat(d_true[t:t + 1], n, axis=0)
+        d_hat = d_model[t:t + n] if oracle else held_disturbance(d_true[t], n, cfg)
         pred = simulate(cfg, eta[t], d_hat)  # shaft prediction (independent of u) and the u = 0 guess
-        w, tau_m = pred["eta"][:-1, 0], pred["signals"][:, _K_TAU]
+        pe = pred["eta"]
         if x_prev is None:
-            x0 = nlp.pack(pred["signals"][:, _K_M:_K_M + 2], pred["eta"][1:, 1:4])
+            x0 = nlp.pack(pred["signals"][:, _K_M:_K_M + 2], pe[1:])
         else:
             x0 = _shift(x_prev, x_prev.size // n)
-        sol, stats, _ = nlp.ipopt.call(x0, nlp.parameters(eta[t, 1:4], w, tau_m, d_hat), lam_x, lam_g)
+        par = nlp.parameters(eta[t], pe[:-1, 0], pe[:-1, 4], pred["signals"][:, _K_TAU], d_hat)
+        sol, stats, _ = nlp.ipopt.call(x0, par, lam_x, lam_g)
         x = np.asarray(sol["x"]).ravel()
         m0 = x[:2]
         if np.all(np.isfinite(m0)):
@@ -116,7 +140,7 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
 
 def run_mpc(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
             **_: Any) -> dict[str, np.ndarray]:
-    """Causal NMPC (grid voltage held as measured over the horizon); see :func:`mpc_rollout`."""
+    """Causal NMPC (measured grid-voltage phasor held in its rotating frame); see :func:`mpc_rollout`."""
     return mpc_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg)
 
 

@@ -267,6 +267,12 @@ class OcpParams(_Section):
     u_max: float = _f(1.0, "pos", "bound on |u| components")
     formulation: str = _f("plant", "str", "'plant': exact NLP in the modulation m_g, u unrestricted (the paper's "
                           "interconnection); 'closed_loop': smoothed closed loop in u with the u_max box")
+    u_weight: float = _f(1e-6, "nonneg", "'plant' only: weight of |u|^2 (per unit, summed over steps) that picks, "
+                         "among near-equal optima, the one handing back to the base controller")
+    lead: int = _f(400, "nonnegint", "'plant' only: steps before a fault where its window starts (see ocp.bounds)")
+    recovery: int = _f(400, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
+                       "imposed on the last 'handover' steps of a window that ends before the horizon")
+    handover: int = _f(40, "posint", "'plant' only: steps at the end of a window with u = 0")
 
     def _check(self) -> None:
         if self.formulation not in ("plant", "closed_loop"):
@@ -280,6 +286,8 @@ class MpcParams(_Section):
     _section = "mpc"
     horizon: int = _f(20, "posint", "prediction steps")
     max_iter: int = _f(20, "posint", "Ipopt iterations per step")
+    u_weight: float = _f(1e-6, "nonneg", "weight of |u|^2 per step (per unit) in the NMPC objective, so that u "
+                         "does not drift along the flat directions of the loss")
 
 
 _SECTIONS: dict[str, type] = {

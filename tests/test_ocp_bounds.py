@@ -110,3 +110,13 @@ def test_resume_solves_only_missing(cfg, tmp_path, monkeypatch):
     recs = bound_profiles(cfg, profiles, workers=1, cache=tmp_path, progress=False)
     assert calls == [profiles[1].name]
     assert [r["name"] for r in recs] == [p.name for p in profiles]
+
+
+def test_replay_tracks_nlp_long_after_the_fault(cfg, tmp_path):
+    # before the windows and the u = 0 hand-over, the replay of this fault drifted by 1000 V after it cleared
+    prof = phase_drop(1500, 100, 400, 1.0)
+    rec, = bound_profiles(cfg, [prof], workers=1, cache=tmp_path, progress=False)
+    traj = load_trajectory(rec)
+    assert np.abs(traj["eta"][:, 1] - traj["eta_nlp"][:, 1]).max() < 2.0  # volts
+    assert rec["replay_cost"] == pytest.approx(rec["nlp_cost"], rel=1e-3, abs=1e-9)
+    assert rec["replay_cost"] < rec["base_cost"]

@@ -25,11 +25,15 @@ def test_runner_contract(name, mpc_cfg, eta0):
     assert np.all(traj["step_time"] > 0) and np.all(np.isfinite(traj["eta"]))
 
 
-def test_no_fault_mpc_stays_at_rest(mpc_cfg, eta0):
-    traj = get_runner("mpc-oracle")(mpc_cfg, balanced(40), eta0)
-    # the loss is flat near rest, so u drifts along its null space (no regularisation) but v_dc does not move
-    assert np.abs(traj["eta"][:, 1] - eta0[1]).max() < 1.0  # volts
-    assert trajectory_metrics(traj, mpc_cfg)["cost"] < 1e-8
+@pytest.mark.parametrize("name", ["mpc", "mpc-oracle"])
+def test_no_fault_mpc_is_the_base(name, mpc_cfg, eta0):
+    prof = balanced(40)
+    traj = get_runner(name)(mpc_cfg, prof, eta0)
+    base = simulate(mpc_cfg, eta0, disturbance(prof, mpc_cfg.drive))
+    # the u regularisation keeps u at zero along the flat directions of the loss; the causal
+    # prediction (measured phasor rotating at 50 Hz) is exact without a fault
+    assert np.abs(traj["u"]).max() < 1e-4
+    assert np.abs(traj["eta"][:, 1] - base["eta"][:, 1]).max() < 1e-2  # volts
 
 
 def test_oracle_beats_base(mpc_cfg, eta0):
