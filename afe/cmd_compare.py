@@ -18,7 +18,7 @@ from ocp.params import Config
 from ocp.scenarios import test_profile
 
 #: the costly controllers' scenarios on the shipped defaults, chosen to fit the 10-minute budget
-DEFAULT_COSTLY = "test_first,heldout:0-4"
+DEFAULT_COSTLY = "test_first,heldout:0-2"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -91,7 +91,10 @@ def _notes(controllers: list[str], args: argparse.Namespace) -> list[str]:
             "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
             "is not computed for them.",
             "Residuals compare each run with the base controller's run on the same scenario; "
-            "`residual_v_dc` is the largest difference over the last grid period of the horizon."]
+            "`residual_v_dc` is the largest difference over the last grid period of the horizon. The base "
+            "controller needs about a second to bring v_dc back after a deep fault, so on the 2000-step "
+            "scenarios the residual mostly measures how much faster a controller recovers; the test profile, "
+            "with 1.45 s between its faults, is where convergence to the same trajectory is checked (claims)."]
 
 
 def run(args: argparse.Namespace) -> int:
