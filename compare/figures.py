@@ -62,11 +62,13 @@ def fig_vdc(trajs: Trajs, cfg: Config, path: Path) -> Path:
 
 
 def fig_ig(trajs: Trajs, cfg: Config, path: Path) -> Path:
-    """``|i_g|`` of each controller with ``i_max`` (paper Fig. 'ig_profile')."""
+    """``|i_g|`` with ``i_max`` (paper Fig. 'ig_profile'): rPB on top, the others faint behind it."""
     fig, ax = plt.subplots(figsize=(10, 3.6))
-    for name, tr in trajs.items():
+    for name, tr in sorted(trajs.items(), key=lambda kv: kv[0] == "rpb"):
         eta = tr["eta"]
-        ax.plot(_time(len(eta), cfg), np.hypot(eta[:, 2], eta[:, 3]), lw=0.7, label=name, **_style(name))
+        faint = "rpb" in trajs and name != "rpb"
+        ax.plot(_time(len(eta), cfg), np.hypot(eta[:, 2], eta[:, 3]), lw=0.7, alpha=0.45 if faint else 1.0,
+                label=name, **_style(name))
     ax.axhline(cfg.drive.i_max, color="r", ls="--", lw=0.8, label="i_max")
     ax.set(xlabel="t [s]", ylabel="|i_g| [A]")
     ax.grid(alpha=0.3)
