@@ -270,7 +270,7 @@ class OcpParams(_Section):
     u_weight: float = _f(1e-6, "nonneg", "'plant' only: weight of |u|^2 (per unit, summed over steps) that picks, "
                          "among near-equal optima, the one handing back to the base controller")
     lead: int = _f(400, "nonnegint", "'plant' only: steps before a fault where its window starts (see ocp.bounds)")
-    recovery: int = _f(400, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
+    recovery: int = _f(800, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
                        "imposed on the last 'handover' steps of a window that ends before the horizon")
     handover: int = _f(40, "posint", "'plant' only: steps at the end of a window with u = 0")
 
