@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ocp.atomic import atomic_write
 from ocp.params import Config, load_config
 
 __all__ = ["add_common", "config_from", "print_json", "refuse_overwrite", "save_npz"]
@@ -55,8 +55,4 @@ def refuse_overwrite(paths: list[Path], force: bool) -> None:
 
 def save_npz(path: Path, **arrays: Any) -> Path:
     """Atomic ``np.savez_compressed``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **arrays))

@@ -16,6 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ocp.closed_loop import SIGNALS, STATES  # noqa: E402
+from ocp.atomic import atomic_write  # noqa: E402
 from ocp.params import Config  # noqa: E402
 
 from .metrics import PEAKS_HZ, amplitude_spectrum, modulation_norm  # noqa: E402
@@ -33,14 +34,10 @@ def _style(name: str) -> dict:
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     fig.tight_layout()
-    fig.savefig(tmp, dpi=110)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
-    tmp.replace(path)
-    return path
+    return Path(path)
 
 
 def _time(n: int, cfg: Config) -> np.ndarray:

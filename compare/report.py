@@ -13,12 +13,12 @@ import dataclasses
 import io
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from ocp.atomic import atomic_write
 from ocp.metrics import trajectory_metrics
 from ocp.params import Config
 from ocp.scenarios import Profile
@@ -211,10 +211,7 @@ def jsonable(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _write_text(path: Path, text: str) -> Path:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
 def _md_table(header: list[str], rows: list[list[Any]]) -> str:

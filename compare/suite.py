@@ -20,18 +20,18 @@ import hashlib
 import importlib
 import json
 import math
-import os
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 from tqdm import tqdm
 
 from afe.controllers import CONTROLLERS, get_runner, run_base
+from ocp.atomic import atomic_write
 from ocp.params import Config, config_hash
 from ocp.steady_state import operating_point
 
@@ -118,12 +118,6 @@ def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
         np.savez_compressed(fh, **arrays)
 
 
-def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    tmp.replace(path)
-
-
 class RunFolder:
     """The per-run result files of one suite key under ``<out>/runs/<key>/``."""
 
@@ -144,8 +138,8 @@ class RunFolder:
         """Store a finished run: the trajectory first, then the JSON that marks it complete."""
         self.path.mkdir(parents=True, exist_ok=True)
         if traj is not None:
-            _atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
-        _atomic_write(self.json_path(task), lambda p: p.write_text(json.dumps(_finite(record), indent=1)))
+            atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
+        atomic_write(self.json_path(task), lambda p: p.write_text(json.dumps(_finite(record), indent=1)))
 
     def read(self, task: Task) -> dict[str, Any]:
         rec = json.loads(self.json_path(task).read_text())

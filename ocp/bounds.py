@@ -28,6 +28,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from .atomic import atomic_write
 from .closed_loop import simulate
 from .metrics import trajectory_metrics
 from .nlp import build_nlp, exact_cost
@@ -162,12 +163,6 @@ def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:
     return cache / f"{stem}.json", cache / f"{stem}.npz"
 
 
-def _atomic_write(path: Path, write: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    tmp.replace(path)
-
-
 def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     """Write the trajectory, then the record (its presence marks the entry complete)."""
     json_path, npz_path = _paths(cache, record["name"], record["key"])
@@ -177,11 +172,11 @@ def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -
             with open(tmp, "wb") as fh:
                 np.savez_compressed(fh, **arrays)
 
-        _atomic_write(npz_path, write_npz)
+        atomic_write(npz_path, write_npz)
         record = {**record, "trajectory": str(npz_path.resolve())}
     else:
         record = {**record, "trajectory": None}
-    _atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
+    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
     return record
 
 

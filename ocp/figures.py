@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .atomic import atomic_write  # noqa: E402
 from .closed_loop import SIGNALS  # noqa: E402
 from .params import Config  # noqa: E402
 
@@ -44,8 +45,6 @@ def plot_trajectories(trajs: dict[str, dict[str, np.ndarray]], cfg: Config, path
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110))
     plt.close(fig)
-    return path
+    return Path(path)

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from .atomic import atomic_write
+
 __all__ = [
     "ConfigError",
     "DriveParams",
@@ -393,11 +395,7 @@ def save_config(cfg: Config, path: str | Path, sections: list[str] | None = None
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists; pass overwrite=True (or --force) to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(dumps_config(cfg, sections))
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: tmp.write_text(dumps_config(cfg, sections)))
 
 
 def config_hash(cfg: Config, sections: tuple[str, ...] = ("drive", "controller", "loss")) -> str:

@@ -19,6 +19,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .atomic import atomic_write
 from .closed_loop import closed_loop_function, simulate
 from .params import Config, config_hash
 from .scenarios import balanced, disturbance
@@ -87,10 +88,7 @@ def _operating_point(cfg: Config) -> tuple[float, ...]:
         except (ValueError, KeyError):
             pass  # a corrupt cache entry is recomputed and rewritten
     eta = _solve(cfg)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps({"eta": eta.tolist()}))
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"eta": eta.tolist()})))
     return tuple(eta.tolist())
 
 

@@ -13,7 +13,6 @@ seeds. Loading checks all of it and raises :class:`ocp.params.ConfigError`
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from afe import __version__
+from ocp.atomic import atomic_write
 from ocp.params import Config, ConfigError, config_hash
 
 from .imc import N_MLP_IN, N_REN_IN, RpbModel
@@ -75,11 +75,7 @@ def save(path: str | Path, cfg: Config, model: RpbModel, info: dict[str, Any] | 
         "scenario_seed": str(cfg.scenarios.train_seed),
         "info": json.dumps(info or {}),
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    tmp.replace(path)
-    return path
+    return atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 def _read(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
