@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from afe.common import add_common, config_from, print_json
@@ -13,7 +14,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                        description="Train rPB; writes OUT/best.safetensors (best on held-out validation) and "
                                    "OUT/last.safetensors (the full training state, for --resume).")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from last.safetensors")
-    p.add_argument("--epochs", type=int, metavar="N", help="total epochs (default train.epochs)")
+    p.add_argument("--epochs", type=int, metavar="N",
+                   help="total epochs (default train.epochs); a new run decays the learning rate over N, "
+                        "a resumed one keeps its schedule and runs the epochs past it at train.lr_min")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="results/train")
     p.set_defaults(func=run)
@@ -30,6 +33,8 @@ def run(args: argparse.Namespace) -> int:
             if path.exists():
                 raise FileExistsError(f"{path} exists; use --resume to continue that run, --force to start "
                                       f"over, or --out to write elsewhere")
+    if args.epochs is not None and not args.resume:
+        cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=args.epochs))
     res = train(cfg, out, resume=args.resume, epochs=args.epochs, progress=not args.no_progress)
     summary = {"best": str(res.best_path), "last": str(res.last_path), "epochs": res.epochs,
                "best_epoch": res.best_epoch, "best_val": res.best_val, "train_seconds": res.seconds}

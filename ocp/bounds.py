@@ -40,7 +40,7 @@ __all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "bound_pr
            "timing_summary"]
 
 #: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
-FORMULATION = 2
+FORMULATION = 3
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
 
@@ -62,31 +62,36 @@ def bound_key(cfg: Config, profile: Profile) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:
-    """Step ranges ``[lo, hi)`` solved by the NLP, one per fault or group of faults (``plant`` formulation).
+def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int, bool]]:
+    """Step ranges ``[lo, hi)`` solved by the NLP, one per fault or group of faults, and whether each
+    carries the cascade states (``plant`` formulation, :func:`ocp.nlp.build_nlp`).
 
     A fault ``[start, end)`` gets ``[start - ocp.lead, end + ocp.recovery)``, clipped to the
     horizon; windows closer than ``ocp.recovery`` to each other, to step 0 or to the horizon's end
-    are merged or extended to them. Outside the windows ``u = 0``. The ``closed_loop``
-    formulation, and a profile without faults, solve the whole horizon as one window.
+    are merged or extended to them. Outside the windows ``u = 0``. A window that ends before the
+    horizon hands over to the base controller and carries the cascade; so does the last one when
+    more than ``ocp.free_tail`` steps follow its last fault (the open-loop replay of a plant-only
+    optimum drifts after a fault: 1.4 V 500 steps after a 300-step phase loss, 37 V after 800). The
+    ``closed_loop`` formulation, and a profile without faults, solve the whole horizon as one window.
     """
     o, steps = cfg.ocp, profile.steps
     if o.formulation != "plant" or not profile.faults:
-        return [(0, steps)]
+        return [(0, steps, False)]
     out: list[list[int]] = []
     for f in sorted(profile.faults, key=lambda f: f.start):
         lo, hi = max(f.start - o.lead, 0), min(f.end + o.recovery, steps)
         lo = 0 if lo < o.recovery else lo
         if out and lo - out[-1][1] < o.recovery:
-            out[-1][1] = max(out[-1][1], hi)
+            out[-1][1], out[-1][2] = max(out[-1][1], hi), max(out[-1][2], f.end)
         else:
-            out.append([lo, hi])
+            out.append([lo, hi, f.end])
     if steps - out[-1][1] < o.recovery:
         out[-1][1] = steps
-    return [(lo, hi) for lo, hi in out]
+    return [(lo, hi, hi < steps or steps - end > o.free_tail) for lo, hi, end in out]
 
 
-def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[tuple[int, int]]) -> dict[str, Any]:
+def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray,
+                   windows: list[tuple[int, int, bool]]) -> dict[str, Any]:
     """Solve each window from the exact replay's state at its start; ``u = 0`` between windows.
 
     A window that ends before the horizon hands back to the base controller: ``u = 0`` on its last
@@ -97,9 +102,9 @@ def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[t
     steps = d.shape[0]
     u, eta_nlp = np.zeros((steps, 2)), simulate(cfg, eta0, d, with_signals=False)["eta"]
     status, success, iterations, solve_time, build_time, objective = "", True, 0, 0.0, 0.0, 0.0
-    for lo, hi in windows:
+    for lo, hi, cascade in windows:
         start = simulate(cfg, eta0, d[:lo], u[:lo], with_signals=False)["eta"][-1] if lo else eta0
-        nlp = build_nlp(cfg, hi - lo)
+        nlp = build_nlp(cfg, hi - lo, cascade=cascade)
         # only a plant window ends before the horizon (closed_loop solves one whole window)
         sol = nlp.solve(start, d[lo:hi], handover=cfg.ocp.handover) if hi < steps else nlp.solve(start, d[lo:hi])
         u[lo:hi] = sol.u

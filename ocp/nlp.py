@@ -42,15 +42,21 @@ state trajectory (:func:`_controller_along`); replaying it on the closed loop
 reproduces the trajectory (the PI cascade corrects the round-off that an
 open-loop replay of ``m`` would amplify: the DC link with a constant-power load
 is open-loop unstable). ``ocp.u_max`` and ``ocp.smoothing`` are not used.
-The cascade's own states ``c = [i_dc, xi_d, xi_q, e_f, i_f]`` are carried as
-variables (clamps smoothed as below; they do not act on the plant), so that
-``u = m - m_b(c)`` is known inside the NLP: the objective adds
+With ``cascade=True`` the cascade's own states ``c = [i_dc, xi_d, xi_q, e_f, i_f]``
+are carried as variables (clamps smoothed as below; they do not act on the plant),
+so that ``u = m - m_b(c)`` is known inside the NLP: the objective adds
 ``u_weight |u_t|^2`` per step (``ocp.u_weight``, ``mpc.u_weight``), and
 :meth:`PlantNlp.solve` can pin ``u = 0`` on the last ``handover`` steps of a
 window so that the base controller takes over without wound-up integrators
 (:func:`ocp.bounds.fault_windows`). Without them the optimum parks ``xi_d`` on
 its clamp after a deep fault and the fixed-``u`` replay of long horizons drifts
-(1000 V on a 1500-step horizon after a 300-step phase loss).
+(1000 V on a 1500-step horizon after a 300-step phase loss). They cost Ipopt iterations
+(45-200 instead of 17 on the training set's 2000-step faults: the smoothed clamps are
+nearly kinked recursions that Newton's method converges slowly), so
+:func:`ocp.bounds.fault_windows`' last window, which runs to the end of the horizon
+and hands over to no one, is solved with ``cascade=False`` when at most ``ocp.free_tail``
+steps follow its last fault; on the 2000-step faults of the fault sets its replay stays
+within a volt of the NLP (``replay_max_dv_dc``).
 
 ``formulation = "closed_loop"``: smoothed closed loop in ``u``, with ``|u| <= u_max``
 ----------------------------------------------------------------------------------
@@ -220,9 +226,9 @@ def _check_inputs(eta0: np.ndarray, d: np.ndarray, steps: int) -> tuple[np.ndarr
 
 # ----------------------------------------------------------------------------- plant formulation
 
-#: plant NLP: variables per step [m (2), x/scale (3), s (3), c/scale (5)],
+#: plant NLP: variables per step [m (2), x/scale (3), s (3)] and, with the cascade, [c/scale (5)];
 #: parameters per step [w, xi_w, tau_m, tau_l, v_a, v_b]
-_PW, _PQ = 13, 6
+_PX, _PC, _PQ = 8, 5, 6
 #: indices in eta of the controller states the plant NLP carries (xi_w is u-independent: a parameter)
 _CTRL = slice(5, 10)
 
@@ -253,7 +259,10 @@ class PlantNlp:
 
     Attributes
     ----------
-    u_weight : weight of the ``|u|^2`` regularisation in the objective (per unit, per step)
+    u_weight : weight of the ``|u|^2`` regularisation in the objective (per unit, per step);
+        0 without the cascade
+    cascade : whether the cascade states are variables (``u`` known in the NLP: the ``u_weight``
+        term and the hand-over constraint)
     """
 
     cfg: Config
@@ -261,6 +270,12 @@ class PlantNlp:
     ipopt: _Solver
     build_time: float
     u_weight: float
+    cascade: bool
+
+    @property
+    def width(self) -> int:
+        """Variables per step."""
+        return _PX + (_PC if self.cascade else 0)
 
     def parameters(self, eta0: np.ndarray, w: np.ndarray, xi_w: np.ndarray, tau_m: np.ndarray,
                    d: np.ndarray) -> np.ndarray:
@@ -274,19 +289,20 @@ class PlantNlp:
         d : (T, 3) disturbance
         """
         eta0 = np.asarray(eta0, dtype=float).reshape(NX)
-        z0 = np.concatenate([eta0[1:4] / self._scale(), eta0[_CTRL] / self._ctrl_scale()])
-        return np.concatenate([z0, np.column_stack([w, xi_w, tau_m, d]).ravel()])
+        z0 = [eta0[1:4] / self._scale()] + ([eta0[_CTRL] / self._ctrl_scale()] if self.cascade else [])
+        return np.concatenate(z0 + [np.column_stack([w, xi_w, tau_m, d]).ravel()])
 
     def pack(self, m: np.ndarray, eta: np.ndarray) -> np.ndarray:
         """Primal vector from ``m`` (T, 2) and the states ``eta`` (T, 10) at steps 1..T."""
         p = self.cfg.drive
         x = eta[:, 1:4]
         s = _slacks(x[:, 0] / p.v_ref, np.hypot(x[:, 1], x[:, 2]) / p.i_max, p.band)
-        return np.hstack([m, x / self._scale(), s, eta[:, _CTRL] / self._ctrl_scale()]).ravel()
+        cols = [m, x / self._scale(), s] + ([eta[:, _CTRL] / self._ctrl_scale()] if self.cascade else [])
+        return np.hstack(cols).ravel()
 
     def unpack(self, xv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``m`` (T, 2) and electrical states ``[v_dc, i_a, i_b]`` (T, 3) at steps 1..T from a primal vector."""
-        w = np.asarray(xv, dtype=float).reshape(self.steps, _PW)
+        w = np.asarray(xv, dtype=float).reshape(self.steps, self.width)
         return w[:, :2].copy(), w[:, 2:5] * self._scale()
 
     def _scale(self) -> np.ndarray:
@@ -299,9 +315,9 @@ class PlantNlp:
     def solve(self, eta0: np.ndarray, d: np.ndarray, handover: int = 0) -> OcpSolution:
         """Bound from ``eta0`` (10,) under ``d`` (T, 3), starting from the base rollout; failures are in ``status``.
 
-        ``handover`` (steps): ``u = m - m_b`` is constrained to 0 on the last ``handover`` steps
-        (with the cascade's clamps smoothed), so that the base controller can take over after the
-        horizon without a transient from wound-up integrators.
+        ``handover`` (steps; needs the cascade): ``u = m - m_b`` is constrained to 0 on the last
+        ``handover`` steps (with the cascade's clamps smoothed), so that the base controller can take
+        over after the horizon without a transient from wound-up integrators.
         """
         eta0, d = _check_inputs(eta0, d, self.steps)
         base = simulate(self.cfg, eta0, d)
@@ -309,6 +325,8 @@ class PlantNlp:
         x0 = self.pack(base["signals"][:, _K_M:_K_M + 2], be[1:])
         solver = self.ipopt
         if handover:
+            if not self.cascade:
+                raise ValueError("handover needs the cascade states: build the NLP with cascade=True")
             rows = solver.lbg.size // self.steps
             lbg, ubg = solver.lbg.reshape(self.steps, rows).copy(), solver.ubg.reshape(self.steps, rows).copy()
             lbg[-handover:, -2:] = ubg[-handover:, -2:] = 0.0
@@ -322,41 +340,51 @@ class PlantNlp:
         return _solution(sol, stats, elapsed, np.asarray(u).T, eta, self.cfg)
 
 
-def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool, u_weight: float) -> PlantNlp:
+def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool, u_weight: float,
+                 cascade: bool) -> PlantNlp:
     t0 = time.perf_counter()
     p = cfg.drive
     scale = ca.DM([p.v_ref, p.i_max, p.i_max])
-    c_scale = ca.DM(state_scale(cfg)[_CTRL])
-    z = ca.SX.sym("z", 8)  # [x/scale (3), c/scale (5)] at step t
-    w = ca.SX.sym("w", _PW)
+    nc = _PC if cascade else 0
+    z = ca.SX.sym("z", 3 + nc)  # [x/scale (3), c/scale (nc)] at step t
+    w = ca.SX.sym("w", _PX + nc)
     q = ca.SX.sym("q", _PQ)
-    m, xn, s, cn = w[:2], w[2:5], w[5:8], w[8:]
-    xs, cs = z[:3] * scale, z[3:] * c_scale
+    m, xn, s = w[:2], w[2:5], w[5:8]
+    xs = z[:3] * scale
     _, v_next, ia_next, ib_next = plant_step(q[0], xs[0], xs[1], xs[2], q[2], m[0], m[1], q[3], q[4], q[5], p)
     g_dyn = (ca.vertcat(v_next, ia_next, ib_next) - xn * scale) / scale
-    # the cascade run on the plant trajectory, clamps smoothed: only its m_b enters, through the u term
-    eta = [q[0], xs[0], xs[1], xs[2], q[1], cs[0], cs[1], cs[2], cs[3], cs[4]]
-    nxt, sig = step(eta, [0.0, 0.0], [q[3], q[4], q[5]], cfg, smooth_ops(cfg.ocp.smoothing))
-    g_ctrl = (ca.vertcat(*nxt[5:]) - cn * c_scale) / c_scale
     g_bar, loss = _barrier_rows(xn[0], ca.sqrt(xn[1] ** 2 + xn[2] ** 2), s, cfg)
-    loss = loss + u_weight * ((m[0] - sig[_K_MB]) ** 2 + (m[1] - sig[_K_MB + 1]) ** 2)
-    g_u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])  # free, except where handover pins u = 0
-    g = ca.vertcat(g_dyn, g_ctrl, g_bar, (m[0] ** 2 + m[1] ** 2) / p.m_max ** 2, g_u)
+    g_norm = (m[0] ** 2 + m[1] ** 2) / p.m_max ** 2
+    lbg = [0.0] * 3 + [1.0 - p.band, -_INF, -_INF, -_INF]
+    ubg = [0.0] * 3 + [_INF, 1.0 + p.band, 1.0, 1.0]
+    if cascade:
+        # the cascade run on the plant trajectory, clamps smoothed: only its m_b enters, through u
+        c_scale = ca.DM(state_scale(cfg)[_CTRL])
+        cn, cs = w[8:], z[3:] * c_scale
+        eta = [q[0], xs[0], xs[1], xs[2], q[1], cs[0], cs[1], cs[2], cs[3], cs[4]]
+        nxt, sig = step(eta, [0.0, 0.0], [q[3], q[4], q[5]], cfg, smooth_ops(cfg.ocp.smoothing))
+        g_ctrl = (ca.vertcat(*nxt[5:]) - cn * c_scale) / c_scale
+        g_u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])  # free, except where handover pins u = 0
+        loss = loss + u_weight * ca.sumsqr(g_u)
+        g = ca.vertcat(g_dyn, g_ctrl, g_bar, g_norm, g_u)
+        lbg = lbg[:3] + [0.0] * _PC + lbg[3:] + [-_INF, -_INF]
+        ubg = ubg[:3] + [0.0] * _PC + ubg[3:] + [_INF, _INF]
+    else:
+        u_weight = 0.0
+        g = ca.vertcat(g_dyn, g_bar, g_norm)
     interval = ca.Function("interval", [z, w, q], [g, loss]).map(steps)
-    xv = ca.MX.sym("x", _PW, steps)
-    par = ca.MX.sym("p", 8 + _PQ * steps)
-    z_next = ca.vertcat(xv[2:5, :], xv[8:, :])
-    z_prev = ca.horzcat(par[:8], z_next[:, :steps - 1]) if steps > 1 else par[:8]
-    gg, ll = interval(z_prev, xv, ca.reshape(par[8:], _PQ, steps))
+    xv = ca.MX.sym("x", _PX + nc, steps)
+    par = ca.MX.sym("p", 3 + nc + _PQ * steps)
+    z_next = ca.vertcat(xv[2:5, :], xv[8:, :]) if cascade else xv[2:5, :]
+    z_prev = ca.horzcat(par[:3 + nc], z_next[:, :steps - 1]) if steps > 1 else par[:3 + nc]
+    gg, ll = interval(z_prev, xv, ca.reshape(par[3 + nc:], _PQ, steps))
     # a sum, not a mean: the slacks' complementarity then ends near 1e-7 instead of 1e-4
     nlp = {"x": ca.vec(xv), "p": par, "f": ca.sum2(ll), "g": ca.vec(gg)}
     solver = ca.nlpsol("ocp_plant", "ipopt", nlp, _ipopt_options(cfg, max_iter, warm_start))
-    lbw = [-_INF] * 5 + [0.0] * 3 + [-_INF] * 5
-    lbg = [0.0] * 8 + [1.0 - p.band, -_INF, -_INF, -_INF, -_INF, -_INF]
-    ubg = [0.0] * 8 + [_INF, 1.0 + p.band, 1.0, 1.0, _INF, _INF]
-    ipopt = _Solver(solver, np.tile(lbw, steps), np.full(_PW * steps, _INF), np.tile(lbg, steps),
+    lbw = [-_INF] * 5 + [0.0] * 3 + [-_INF] * nc
+    ipopt = _Solver(solver, np.tile(lbw, steps), np.full((_PX + nc) * steps, _INF), np.tile(lbg, steps),
                     np.tile(ubg, steps))
-    return PlantNlp(cfg, steps, ipopt, time.perf_counter() - t0, u_weight)
+    return PlantNlp(cfg, steps, ipopt, time.perf_counter() - t0, u_weight, cascade)
 
 
 # ----------------------------------------------------------------------------- closed-loop formulation
@@ -426,7 +454,7 @@ def _build_closed_loop(cfg: Config, steps: int, max_iter: int | None, warm_start
 
 @lru_cache(maxsize=8)
 def build_nlp(cfg: Config, steps: int, max_iter: int | None = None, warm_start: bool = False,
-              u_weight: float | None = None) -> PlantNlp | ClosedLoopNlp:
+              u_weight: float | None = None, cascade: bool = True) -> PlantNlp | ClosedLoopNlp:
     """Build (once per process and arguments) the NLP of ``cfg.ocp.formulation`` for a ``steps``-long horizon.
 
     Parameters
@@ -437,9 +465,13 @@ def build_nlp(cfg: Config, steps: int, max_iter: int | None = None, warm_start: 
     warm_start : tell Ipopt to start from the given primal-dual point (MPC)
     u_weight : ``plant`` only: weight of ``|u|^2`` per step (default ``cfg.ocp.u_weight``; the MPC
         passes ``cfg.mpc.u_weight``)
+    cascade : ``plant`` only: carry the cascade states, so that ``u`` is known inside the NLP
+        (``u_weight``, hand-over). Without them (``u_weight`` unused) the NLP is the plant alone:
+        17 Ipopt iterations instead of 45-200 on the 2000-step phase-C faults of the training set
     """
     if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
         raise ValueError(f"steps = {steps!r} is invalid: must be an integer >= 1")
     if cfg.ocp.formulation == "closed_loop":
         return _build_closed_loop(cfg, steps, max_iter, warm_start)
-    return _build_plant(cfg, steps, max_iter, warm_start, cfg.ocp.u_weight if u_weight is None else u_weight)
+    return _build_plant(cfg, steps, max_iter, warm_start, cfg.ocp.u_weight if u_weight is None else u_weight,
+                        cascade)

@@ -249,7 +249,9 @@ class TrainParams(_Section):
 
     _section = "train"
     epochs: int = _f(400, "posint", "epochs (the paper: 2600; 400 fit ~35 min on one shared core, rpb/checkpoints)")
-    lr: float = _f(1e-3, "pos", "Adam learning rate")
+    lr: float = _f(1e-3, "pos", "Adam learning rate at the start")
+    lr_min: float = _f(1e-5, "nonneg", "learning rate at the end of the cosine decay over train.epochs "
+                       "(lr_min = lr: constant)")
     batch: int = _f(100, "posint", "samples per gradient step (3 Adam steps per epoch over the 300 faults)")
     seed: int = _f(0, "nonnegint", "")
     checkpoint_every: int = _f(10, "posint", "epochs between checkpoints")
@@ -270,11 +272,14 @@ class OcpParams(_Section):
     formulation: str = _f("plant", "str", "'plant': exact NLP in the modulation m_g, u unrestricted (the paper's "
                           "interconnection); 'closed_loop': smoothed closed loop in u with the u_max box")
     u_weight: float = _f(1e-6, "nonneg", "'plant' only: weight of |u|^2 (per unit, summed over steps) that picks, "
-                         "among near-equal optima, the one handing back to the base controller")
+                         "among near-equal optima, the one handing back to the base controller (windows with the "
+                         "cascade states; ocp.bounds.fault_windows)")
     lead: int = _f(400, "nonnegint", "'plant' only: steps before a fault where its window starts (see ocp.bounds)")
     recovery: int = _f(800, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
                        "imposed on the last 'handover' steps of a window that ends before the horizon")
     handover: int = _f(40, "posint", "'plant' only: steps at the end of a window with u = 0")
+    free_tail: int = _f(500, "nonnegint", "'plant' only: the last window, when at most this many steps follow its "
+                        "last fault, is solved without the cascade states (fast; see ocp.bounds.fault_windows)")
 
     def _check(self) -> None:
         if self.formulation not in ("plant", "closed_loop"):

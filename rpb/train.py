@@ -2,7 +2,10 @@
 
 One epoch is one pass over the training faults in mini-batches of
 ``train.batch`` samples (shuffled with a seeded generator; the default batch
-is the whole set, one Adam step per epoch). The loss is the spec's, the mean
+is the whole set, one Adam step per epoch). The learning rate decays from
+``train.lr`` to ``train.lr_min`` along a cosine over the Adam steps of the
+``train.epochs`` the run was started with (:func:`learning_rate`); epochs added
+by a resume beyond them run at ``lr_min``. The loss is the spec's, the mean
 over steps 1..T and samples (:mod:`ocp.loss`). After every epoch the
 controller is validated on the first ``train.n_val`` held-out faults (never
 on training faults) and the best one so far is written to ``best.safetensors``.
@@ -15,6 +18,7 @@ run that was never interrupted (same machine, same thread count).
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +34,7 @@ from ocp.steady_state import operating_point
 from . import checkpoint
 from .imc import Batch, RpbModel, StepFn, make_batch, make_step, rollout
 
-__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "train"]
+__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "learning_rate", "train"]
 
 #: sections a training run depends on (a resume must match them; ``train.epochs`` may change)
 TRAIN_SECTIONS = ("drive", "controller", "loss", "scenarios", "rpb", "train")
@@ -55,6 +59,12 @@ class TrainResult:
     best_val: float
     seconds: float
     history: list[dict[str, Any]]
+
+
+def learning_rate(step: int, total: int, lr: float, lr_min: float) -> float:
+    """Cosine decay: ``lr`` at Adam step 0, ``lr_min`` at step ``total`` and after."""
+    frac = min(step / total, 1.0) if total > 0 else 1.0
+    return lr_min + 0.5 * (lr - lr_min) * (1.0 + math.cos(math.pi * frac))
 
 
 def _resume_key(cfg: Config) -> str:
@@ -93,7 +103,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         threads, unroll)
     out : output folder
     resume : continue from ``out/last.safetensors``
-    epochs : total epochs (overrides ``train.epochs``)
+    epochs : stop after this many epochs in all (default ``train.epochs``); the learning-rate
+        schedule stays the one of ``train.epochs`` (of the original run when resuming)
     compile : ``torch.compile`` the step (fast; off in tests, where compiling costs more than it saves)
     progress : show a tqdm bar with the loss terms
 
@@ -118,11 +129,13 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
     val_set = make_batch(cfg, heldout[:tp.n_val], eta0).to(dtype)
     n = train_set.eta0.shape[1]
     batch_size = min(tp.batch, n)
+    steps_per_epoch = -(-n // batch_size)
 
     model = RpbModel(cfg, seed=tp.seed).to(dtype)
     opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
     shuffle = torch.Generator().manual_seed(tp.seed + 1)
     start, best_val, best_epoch, history, elapsed = 0, float("inf"), -1, [], 0.0
+    schedule_epochs = tp.epochs
     if resume:
         ckpt = checkpoint.load(last_path, cfg)
         info = ckpt.meta["info"]
@@ -134,6 +147,7 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         shuffle.set_state(ckpt.tensors["rng.shuffle"])
         start, best_val, best_epoch = info["epoch"], info["best_val"], info["best_epoch"]
         history, elapsed = info["history"], info["seconds"]
+        schedule_epochs = info["schedule_epochs"]
         if start >= n_epochs:
             raise ConfigError(f"{last_path} already has {start} epochs; pass --epochs N with N > {start} "
                               f"to train further")
@@ -146,7 +160,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         tensors, groups = _optim_tensors(opt)
         tensors["rng.shuffle"] = shuffle.get_state()
         info = {"epoch": epoch, "best_val": best_val, "best_epoch": best_epoch, "history": history,
-                "seconds": elapsed, "param_groups": groups, "resume_key": _resume_key(cfg)}
+                "seconds": elapsed, "param_groups": groups, "resume_key": _resume_key(cfg),
+                "schedule_epochs": schedule_epochs}
         checkpoint.save(last_path, cfg, model, info, tensors)
 
     bar = tqdm(range(start, n_epochs), initial=start, total=n_epochs, disable=not progress, desc="train",
@@ -155,7 +170,10 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         t0 = time.perf_counter()
         perm = torch.randperm(n, generator=shuffle)
         sums = torch.zeros(3, dtype=dtype)
-        for k in range(0, n, batch_size):
+        for j, k in enumerate(range(0, n, batch_size)):
+            lr = learning_rate(epoch * steps_per_epoch + j, schedule_epochs * steps_per_epoch, tp.lr, tp.lr_min)
+            for group in opt.param_groups:
+                group["lr"] = lr
             idx = perm[k:k + batch_size]
             res = rollout(model, train_set.select(idx), step, unroll)
             loss = res.loss
@@ -175,9 +193,9 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         if val < best_val:
             best_val, best_epoch = val, epoch + 1
             checkpoint.save(best_path, cfg, model, {"epoch": epoch + 1, "val": val, "train_terms": terms})
-        history.append({"epoch": epoch + 1, **dict(zip(TERMS, terms)), "val": val})
+        history.append({"epoch": epoch + 1, **dict(zip(TERMS, terms)), "val": val, "lr": lr})
         bar.set_postfix(nom=f"{terms[0]:.3g}", v=f"{terms[1]:.3g}", i=f"{terms[2]:.3g}", val=f"{val:.4g}",
-                        best=f"{best_val:.4g}@{best_epoch}")
+                        lr=f"{lr:.2g}", best=f"{best_val:.4g}@{best_epoch}")
         if (epoch + 1) % tp.checkpoint_every == 0 or epoch + 1 == n_epochs:
             save_state(epoch + 1)
     bar.close()

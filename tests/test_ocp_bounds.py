@@ -11,7 +11,7 @@ from ocp.closed_loop import simulate
 from ocp.metrics import trajectory_metrics
 from ocp.nlp import build_nlp
 from ocp.params import Config, LossParams, OcpParams
-from ocp.scenarios import balanced, disturbance, phase_drop
+from ocp.scenarios import Fault, Profile, balanced, disturbance, phase_drop
 
 STEPS = 240
 FAULT = phase_drop(STEPS, 40, 200, 1.0)
@@ -120,3 +120,14 @@ def test_replay_tracks_nlp_long_after_the_fault(cfg, tmp_path):
     assert np.abs(traj["eta"][:, 1] - traj["eta_nlp"][:, 1]).max() < 2.0  # volts
     assert rec["replay_cost"] == pytest.approx(rec["nlp_cost"], rel=1e-3, abs=1e-9)
     assert rec["replay_cost"] < rec["base_cost"]
+
+
+def test_fault_windows_carry_the_cascade_where_the_replay_needs_it(cfg):
+    o = cfg.ocp
+    # a training-set fault: one window to the horizon, at most free_tail steps after the fault: plant only
+    assert bounds.fault_windows(cfg, phase_drop(2000, 300, 1560, 1.0)) == [(0, 2000, False)]
+    # the fault of test_replay_tracks_nlp_long_after_the_fault: 1100 steps of tail need the cascade
+    assert bounds.fault_windows(cfg, phase_drop(1500, 100, 400, 1.0)) == [(0, 1500, True)]
+    # two faults far apart: the first window hands over (cascade), the last one runs to the horizon
+    prof = Profile(6000, (Fault(300, 900, 1.0), Fault(4000, 5600, 0.6)))
+    assert bounds.fault_windows(cfg, prof) == [(0, 900 + o.recovery, True), (4000 - o.lead, 6000, False)]

@@ -67,3 +67,13 @@ def test_cli_refuses_to_overwrite_and_resume_needs_more_epochs(tmp_path, capsys)
     assert main(["train", "--config", str(cfg_file), "--out", str(out), "--resume", "--no-progress"]) == 2
     assert "corrupt" in capsys.readouterr().err
     assert Path(out / "last.safetensors").read_bytes() == b"x"
+
+
+def test_learning_rate_decays_along_a_cosine_and_resume_keeps_it(tiny, tmp_path):
+    lr = [train_mod.learning_rate(k, 10, 1e-3, 1e-5) for k in range(13)]
+    assert lr[0] == pytest.approx(1e-3) and lr[10] == pytest.approx(1e-5) and lr[12] == pytest.approx(1e-5)
+    assert lr[5] == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert all(a > b for a, b in zip(lr[:10], lr[1:11]))
+    # 3 epochs of 2 Adam steps: the last epoch's last step is step 5 of 6
+    res = train_mod.train(tiny, tmp_path / "lr", compile=False, progress=False)
+    assert res.history[-1]["lr"] == pytest.approx(train_mod.learning_rate(5, 6, tiny.train.lr, tiny.train.lr_min))
