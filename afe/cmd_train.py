@@ -17,6 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, metavar="N",
                    help="total epochs (default train.epochs); a new run decays the learning rate over N, "
                         "a resumed one keeps its schedule and runs the epochs past it at train.lr_min")
+    p.add_argument("--init", metavar="CHECKPOINT",
+                   help="start from this checkpoint's weights (fine-tuning) instead of the seeded initialisation")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="results/train")
     p.set_defaults(func=run)
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
                                       f"over, or --out to write elsewhere")
     if args.epochs is not None and not args.resume:
         cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=args.epochs))
-    res = train(cfg, out, resume=args.resume, epochs=args.epochs, progress=not args.no_progress)
+    res = train(cfg, out, resume=args.resume, epochs=args.epochs, init=args.init, progress=not args.no_progress)
     summary = {"best": str(res.best_path), "last": str(res.last_path), "epochs": res.epochs,
                "best_epoch": res.best_epoch, "best_val": res.best_val, "train_seconds": res.seconds}
     if args.json:

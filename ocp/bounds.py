@@ -71,7 +71,9 @@ def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int, bool]]:
     are merged or extended to them. Outside the windows ``u = 0``. A window that ends before the
     horizon hands over to the base controller and carries the cascade; so does the last one when
     more than ``ocp.free_tail`` steps follow its last fault (the open-loop replay of a plant-only
-    optimum drifts after a fault: 1.4 V 500 steps after a 300-step phase loss, 37 V after 800). The
+    optimum drifts after a fault: 1.4 V 500 steps after a 300-step phase loss, 37 V after 800, which
+    the replayed cost then contains; 7 V and a replayed cost of 4e-8 against the base's 2.5 on
+    the test profile's first fault with 760 steps of tail, solved in 17 iterations). The
     ``closed_loop`` formulation, and a profile without faults, solve the whole horizon as one window.
     """
     o, steps = cfg.ocp, profile.steps

@@ -249,15 +249,20 @@ class TrainParams(_Section):
 
     _section = "train"
     epochs: int = _f(400, "posint", "epochs (the paper: 2600; 400 fit ~35 min on one shared core, rpb/checkpoints)")
-    lr: float = _f(1e-3, "pos", "Adam learning rate at the start")
-    lr_min: float = _f(1e-5, "nonneg", "learning rate at the end of the cosine decay over train.epochs "
-                       "(lr_min = lr: constant)")
+    lr: float = _f(1e-3, "pos", "Adam learning rate (at the start with lr_schedule = 'cosine')")
+    lr_schedule: str = _f("constant", "str", "'constant' (the paper) or 'cosine': decay from lr to lr_min over "
+                          "train.epochs (rpb.train.learning_rate)")
+    lr_min: float = _f(1e-5, "nonneg", "learning rate at the end of the cosine decay")
     batch: int = _f(100, "posint", "samples per gradient step (3 Adam steps per epoch over the 300 faults)")
     seed: int = _f(0, "nonnegint", "")
     checkpoint_every: int = _f(10, "posint", "epochs between checkpoints")
     n_val: int = _f(20, "posint", "held-out samples used for validation")
     threads: int = _f(1, "posint", "torch intra-op threads")
     unroll: int = _f(4, "posint", "closed-loop steps per compiled call (must divide the horizon, else 1)")
+
+    def _check(self) -> None:
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"train.lr_schedule = {self.lr_schedule!r} is invalid: must be 'constant' or 'cosine'")
 
 
 @dataclass(frozen=True)
@@ -278,7 +283,7 @@ class OcpParams(_Section):
     recovery: int = _f(800, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
                        "imposed on the last 'handover' steps of a window that ends before the horizon")
     handover: int = _f(40, "posint", "'plant' only: steps at the end of a window with u = 0")
-    free_tail: int = _f(500, "nonnegint", "'plant' only: the last window, when at most this many steps follow its "
+    free_tail: int = _f(800, "nonnegint", "'plant' only: the last window, when at most this many steps follow its "
                         "last fault, is solved without the cascade states (fast; see ocp.bounds.fault_windows)")
 
     def _check(self) -> None:

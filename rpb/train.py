@@ -2,10 +2,11 @@
 
 One epoch is one pass over the training faults in mini-batches of
 ``train.batch`` samples (shuffled with a seeded generator; the default batch
-is the whole set, one Adam step per epoch). The learning rate decays from
-``train.lr`` to ``train.lr_min`` along a cosine over the Adam steps of the
-``train.epochs`` the run was started with (:func:`learning_rate`); epochs added
-by a resume beyond them run at ``lr_min``. The loss is the spec's, the mean
+is the whole set, one Adam step per epoch). The learning rate is ``train.lr``
+or, with ``train.lr_schedule = 'cosine'``, decays from it to ``train.lr_min``
+over the Adam steps of the ``train.epochs`` the run was started with
+(:func:`learning_rate`; epochs added by a resume beyond them run at
+``lr_min``). The loss is the spec's, the mean
 over steps 1..T and samples (:mod:`ocp.loss`). After every epoch the
 controller is validated on the first ``train.n_val`` held-out faults (never
 on training faults) and the best one so far is written to ``best.safetensors``.
@@ -94,7 +95,7 @@ def _evaluate(model: RpbModel, batch: Batch, step: StepFn, unroll: int) -> float
 
 
 def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | None = None,
-          compile: bool = True, progress: bool = True) -> TrainResult:
+          init: str | Path | None = None, compile: bool = True, progress: bool = True) -> TrainResult:
     """Train rPB and write ``best.safetensors`` and ``last.safetensors`` under ``out``.
 
     Parameters
@@ -103,6 +104,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         threads, unroll)
     out : output folder
     resume : continue from ``out/last.safetensors``
+    init : start from the weights of this checkpoint (fine-tuning; same model configuration)
+        instead of the seeded initialisation, with a fresh optimizer and schedule
     epochs : stop after this many epochs in all (default ``train.epochs``); the learning-rate
         schedule stays the one of ``train.epochs`` (of the original run when resuming)
     compile : ``torch.compile`` the step (fast; off in tests, where compiling costs more than it saves)
@@ -131,7 +134,12 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
     batch_size = min(tp.batch, n)
     steps_per_epoch = -(-n // batch_size)
 
-    model = RpbModel(cfg, seed=tp.seed).to(dtype)
+    if resume and init is not None:
+        raise ConfigError("--init starts a new run from a checkpoint's weights; --resume continues one: not both")
+    model = RpbModel(cfg, seed=tp.seed)
+    if init is not None:
+        model.load_state_dict(checkpoint.load_model(init, cfg).state_dict())
+    model = model.to(dtype)
     opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
     shuffle = torch.Generator().manual_seed(tp.seed + 1)
     start, best_val, best_epoch, history, elapsed = 0, float("inf"), -1, [], 0.0
@@ -161,7 +169,7 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         tensors["rng.shuffle"] = shuffle.get_state()
         info = {"epoch": epoch, "best_val": best_val, "best_epoch": best_epoch, "history": history,
                 "seconds": elapsed, "param_groups": groups, "resume_key": _resume_key(cfg),
-                "schedule_epochs": schedule_epochs}
+                "schedule_epochs": schedule_epochs, "init": str(init) if init is not None else None}
         checkpoint.save(last_path, cfg, model, info, tensors)
 
     bar = tqdm(range(start, n_epochs), initial=start, total=n_epochs, disable=not progress, desc="train",
@@ -171,7 +179,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         perm = torch.randperm(n, generator=shuffle)
         sums = torch.zeros(3, dtype=dtype)
         for j, k in enumerate(range(0, n, batch_size)):
-            lr = learning_rate(epoch * steps_per_epoch + j, schedule_epochs * steps_per_epoch, tp.lr, tp.lr_min)
+            lr = tp.lr if tp.lr_schedule == "constant" else learning_rate(
+                epoch * steps_per_epoch + j, schedule_epochs * steps_per_epoch, tp.lr, tp.lr_min)
             for group in opt.param_groups:
                 group["lr"] = lr
             idx = perm[k:k + batch_size]

@@ -1,5 +1,6 @@
 """Training: a resumed run equals the uninterrupted one bit for bit; NaN stops with the epoch named; CLI."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -8,7 +9,7 @@ from safetensors.torch import load_file
 
 import rpb.train as train_mod
 from afe.cli import main
-from ocp.params import Config
+from ocp.params import Config, ConfigError
 from rpb.imc import Rollout
 
 TINY = {
@@ -75,5 +76,33 @@ def test_learning_rate_decays_along_a_cosine_and_resume_keeps_it(tiny, tmp_path)
     assert lr[5] == pytest.approx(0.5 * (1e-3 + 1e-5))
     assert all(a > b for a, b in zip(lr[:10], lr[1:11]))
     # 3 epochs of 2 Adam steps: the last epoch's last step is step 5 of 6
-    res = train_mod.train(tiny, tmp_path / "lr", compile=False, progress=False)
+    cosine = tiny.replace(train=dataclasses.replace(tiny.train, lr_schedule="cosine"))
+    res = train_mod.train(cosine, tmp_path / "cosine", compile=False, progress=False)
     assert res.history[-1]["lr"] == pytest.approx(train_mod.learning_rate(5, 6, tiny.train.lr, tiny.train.lr_min))
+    cut = train_mod.train(cosine, tmp_path / "cut", epochs=2, compile=False, progress=False)
+    assert cut.history == res.history[:2]
+    resumed = train_mod.train(cosine, tmp_path / "cut", resume=True, compile=False, progress=False)
+    assert resumed.history == res.history
+    const = train_mod.train(tiny, tmp_path / "const", epochs=1, compile=False, progress=False)
+    assert const.history[0]["lr"] == tiny.train.lr
+
+
+def test_init_starts_from_the_checkpoint_weights(tiny, tmp_path):
+    first = train_mod.train(tiny, tmp_path / "first", epochs=2, compile=False, progress=False)
+    best_val = first.best_val
+    # with a vanishing learning rate the first validation is the checkpoint's own
+    still = tiny.replace(train=dataclasses.replace(tiny.train, lr=1e-12))
+    res = train_mod.train(still, tmp_path / "init", epochs=1, init=first.best_path, compile=False, progress=False)
+    assert res.history[0]["val"] == pytest.approx(best_val, rel=1e-5)
+    fresh = train_mod.train(still, tmp_path / "fresh", epochs=1, compile=False, progress=False)
+    assert fresh.history[0]["val"] != pytest.approx(best_val, rel=1e-3)
+    with pytest.raises(ConfigError, match="not both"):
+        train_mod.train(tiny, tmp_path / "first", resume=True, init=first.best_path, compile=False, progress=False)
+    other = tiny.replace(rpb=dataclasses.replace(tiny.rpb, n_states=3))
+    with pytest.raises(ConfigError, match="other model dimensions"):
+        train_mod.train(other, tmp_path / "other", epochs=1, init=first.best_path, compile=False, progress=False)
+
+
+def test_bad_lr_schedule_is_named():
+    with pytest.raises(ConfigError, match="train.lr_schedule = 'linear' is invalid"):
+        Config.from_dict({"train": {"lr_schedule": "linear"}})
