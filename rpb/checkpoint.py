@@ -100,8 +100,8 @@ def _diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
     return out
 
 
-def load(path: str | Path, cfg: Config) -> Checkpoint:
-    """Read and validate a checkpoint against ``cfg`` (format, dimensions, config, tensor shapes)."""
+def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS) -> Checkpoint:
+    """Read and validate a checkpoint against ``cfg`` (format, dimensions, the config ``sections``)."""
     path = Path(path)
     tensors, meta = _read(path)
     if meta.get("format") != FORMAT:
@@ -118,18 +118,20 @@ def load(path: str | Path, cfg: Config) -> Checkpoint:
            if stored_dims.get(k) != v]
     if bad:
         raise ConfigError(f"checkpoint {path} has other model dimensions (rpb section): " + "; ".join(bad))
-    if meta.get("config_hash") != config_hash(cfg, MODEL_SECTIONS):
-        current = {k: v for k, v in cfg.to_dict().items() if k in MODEL_SECTIONS}
-        diffs = _diff(stored_cfg, current) or ["the stored config hash differs"]
+    current = {k: v for k, v in cfg.to_dict().items() if k in sections}
+    stored = {k: v for k, v in stored_cfg.items() if k in sections}
+    if sections == MODEL_SECTIONS and meta.get("config_hash") != config_hash(cfg, MODEL_SECTIONS) \
+            or stored != current:
+        diffs = _diff(stored, current) or ["the stored config hash differs"]
         raise ConfigError(f"checkpoint {path} was trained for another configuration: " + "; ".join(diffs))
     decoded = dict(meta)
     decoded.update(dims=stored_dims, config=stored_cfg, info=info)
     return Checkpoint(path, tensors, decoded)
 
 
-def load_model(path: str | Path, cfg: Config) -> RpbModel:
-    """The trained :class:`RpbModel` of a checkpoint (float64), validated against ``cfg``."""
-    ckpt = load(path, cfg)
+def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS) -> RpbModel:
+    """The trained :class:`RpbModel` of a checkpoint (float64), validated against the ``sections`` of ``cfg``."""
+    ckpt = load(path, cfg, sections)
     model = RpbModel(cfg, seed=0)
     state = ckpt.group("model")
     expected = model.state_dict()

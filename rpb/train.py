@@ -40,6 +40,8 @@ __all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "learning_rate", "t
 #: sections a training run depends on (a resume must match them; ``train.epochs`` may change)
 TRAIN_SECTIONS = ("drive", "controller", "loss", "scenarios", "rpb", "train")
 TERMS = ("nom", "v", "i")
+#: sections an ``init`` checkpoint must match
+INIT_SECTIONS = ("drive", "controller", "rpb")
 #: training precision: float32 runs the compiled step ~1.4x faster than float64 (benchmarks/train_step.py);
 #: checkpoints keep these float32 weights, and the CasADi benchmark evaluates them in float64
 TRAIN_DTYPE = torch.float32
@@ -104,7 +106,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         threads, unroll)
     out : output folder
     resume : continue from ``out/last.safetensors``
-    init : start from the weights of this checkpoint (fine-tuning; same model configuration)
+    init : start from the weights of this checkpoint (fine-tuning; same drive, controller and rpb
+        sections, the loss may differ)
         instead of the seeded initialisation, with a fresh optimizer and schedule
     epochs : stop after this many epochs in all (default ``train.epochs``); the learning-rate
         schedule stays the one of ``train.epochs`` (of the original run when resuming)
@@ -138,7 +141,8 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         raise ConfigError("--init starts a new run from a checkpoint's weights; --resume continues one: not both")
     model = RpbModel(cfg, seed=tp.seed)
     if init is not None:
-        model.load_state_dict(checkpoint.load_model(init, cfg).state_dict())
+        # the loss may differ (fine-tuning on another loss); the model it acts in may not
+        model.load_state_dict(checkpoint.load_model(init, cfg, INIT_SECTIONS).state_dict())
     model = model.to(dtype)
     opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
     shuffle = torch.Generator().manual_seed(tp.seed + 1)

@@ -106,3 +106,15 @@ def test_init_starts_from_the_checkpoint_weights(tiny, tmp_path):
 def test_bad_lr_schedule_is_named():
     with pytest.raises(ConfigError, match="train.lr_schedule = 'linear' is invalid"):
         Config.from_dict({"train": {"lr_schedule": "linear"}})
+
+
+def test_init_accepts_another_loss_not_another_drive(tiny, tmp_path):
+    first = train_mod.train(tiny, tmp_path / "first", epochs=1, compile=False, progress=False)
+    sharper = tiny.replace(loss=dataclasses.replace(tiny.loss, alpha_v=10 * tiny.loss.alpha_v))
+    res = train_mod.train(sharper, tmp_path / "sharper", epochs=1, init=first.best_path, compile=False,
+                          progress=False)
+    assert res.epochs == 1
+    stiffer = tiny.replace(drive=dataclasses.replace(tiny.drive, C=1.1 * tiny.drive.C))
+    with pytest.raises(ConfigError, match=r"drive\.C = "):
+        train_mod.train(stiffer, tmp_path / "stiffer", epochs=1, init=first.best_path, compile=False,
+                        progress=False)
