@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from compare.scenarios import family
 from ocp.bounds import bound_profiles, default_cache, load_trajectory, timing_summary
 from ocp.closed_loop import simulate
 from ocp.figures import plot_trajectories
@@ -29,9 +30,8 @@ KEYS = ("cost", "v_dc_min", "time_outside_band", "longest_violation", "i_g_max",
 
 
 def _first_fault(cfg: Config) -> Profile:
-    """The first fault of the test profile, with 1760 steps of recovery (4000 steps)."""
-    s = cfg.scenarios
-    return Profile(4000, (Fault(s.test_fault1_start, s.test_fault1_end, s.test_fault1_depth),), name="test_fault1")
+    """The first fault of the test profile with 760 steps of recovery (3000 steps): ``test_first`` of the compare suite."""
+    return family(cfg, "test_first")[0].profile
 
 
 def _figures(rec: dict) -> dict:

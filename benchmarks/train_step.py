@@ -16,7 +16,7 @@ medians over ``--repeats``. The naive path also runs with 2 intra-op threads:
 torch's default on these 2-core machines, which the thread choice
 (``train.threads = 1``) is measured against. Compile time is reported apart
 (paid once per training run). Run:
-``.venv/bin/python benchmarks/train_step.py [--json]``.
+``.venv/bin/python benchmarks/train_step.py [--unroll K] [--json]``.
 """
 
 from __future__ import annotations
@@ -91,10 +91,11 @@ def main() -> None:
     ap.add_argument("--horizon", type=int, default=2000)
     ap.add_argument("--naive-horizon", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--unroll", type=int, help="closed-loop steps per compiled call (default train.unroll)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cfg = Config()
-    unroll = cfg.train.unroll
+    unroll = args.unroll or cfg.train.unroll
     model = RpbModel(cfg, seed=0).to(TRAIN_DTYPE)
     eta0 = operating_point(cfg)
     profiles = fault_set(cfg, "train")[:args.batch]
@@ -124,7 +125,7 @@ def main() -> None:
                args.naive_horizon)
     torch.set_num_threads(cfg.train.threads)
     speedup = results["naive_threads1"]["us_per_step"] / results["fast_threads1"]["us_per_step"]
-    summary = {"results": results, "compile_s": compile_s, "dtype": str(TRAIN_DTYPE),
+    summary = {"results": results, "compile_s": compile_s, "dtype": str(TRAIN_DTYPE), "unroll": unroll,
                "speedup_fast_vs_naive": speedup,
                "naive_threads_2_over_1": results["naive_threads2"]["us_per_step"]
                / results["naive_threads1"]["us_per_step"],
@@ -133,7 +134,7 @@ def main() -> None:
         print(json.dumps(summary, indent=2))
         return
     print(f"batch {args.batch}, default REN ({cfg.rpb.n_states} states, {cfg.rpb.n_neurons} neurons), {TRAIN_DTYPE}, "
-          f"forward + backward, median of {args.repeats}; compile {compile_s:.1f} s (once per run)")
+          f"forward + backward, median of {args.repeats}; unroll {unroll}, compile {compile_s:.1f} s (once per run)")
     for name, r in results.items():
         print(f"  {name:15s} horizon {r['horizon']:5d}: {r['us_per_step']:9.1f} us/step  "
               f"{r['sample_steps_per_s']:12.0f} sample-steps/s")
