@@ -41,7 +41,8 @@ then ``u_t = m_t - m_b,t`` with ``m_b`` of the controller run along the optimal
 state trajectory (:func:`_controller_along`); replaying it on the closed loop
 reproduces the trajectory (the PI cascade corrects the round-off that an
 open-loop replay of ``m`` would amplify: the DC link with a constant-power load
-is open-loop unstable). ``ocp.u_max`` and ``ocp.smoothing`` are not used.
+is open-loop unstable). ``ocp.u_max`` is not used, ``ocp.smoothing`` only for the
+cascade states below.
 With ``cascade=True`` the cascade's own states ``c = [i_dc, xi_d, xi_q, e_f, i_f]``
 are carried as variables (clamps smoothed as below; they do not act on the plant),
 so that ``u = m - m_b(c)`` is known inside the NLP: the objective adds
@@ -56,7 +57,9 @@ nearly kinked recursions that Newton's method converges slowly), so
 :func:`ocp.bounds.fault_windows`' last window, which runs to the end of the horizon
 and hands over to no one, is solved with ``cascade=False`` when at most ``ocp.free_tail``
 steps follow its last fault; on the 2000-step faults of the fault sets its replay stays
-within a volt of the NLP (``replay_max_dv_dc``).
+within 1.4 V of the NLP (``replay_max_dv_dc``). A plant-only window cannot hand over: the
+cascade states it leaves at its end are wound up, and the base controller from there
+diverges (on the test profile, v_dc below 0 V within the next fault's window).
 
 ``formulation = "closed_loop"``: smoothed closed loop in ``u``, with ``|u| <= u_max``
 ----------------------------------------------------------------------------------
