@@ -15,8 +15,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "OUT/last.safetensors (the full training state, for --resume).")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from last.safetensors")
     p.add_argument("--epochs", type=int, metavar="N",
-                   help="total epochs (default train.epochs); a new run decays the learning rate over N, "
-                        "a resumed one keeps its schedule and runs the epochs past it at train.lr_min")
+                   help="total epochs (default train.epochs); with train.lr_schedule = 'cosine' a new run decays "
+                        "the learning rate over N, a resumed one keeps its schedule and runs past it at lr_min")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (fine-tuning) instead of the seeded initialisation")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

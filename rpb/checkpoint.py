@@ -120,9 +120,8 @@ def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIO
         raise ConfigError(f"checkpoint {path} has other model dimensions (rpb section): " + "; ".join(bad))
     current = {k: v for k, v in cfg.to_dict().items() if k in sections}
     stored = {k: v for k, v in stored_cfg.items() if k in sections}
-    if sections == MODEL_SECTIONS and meta.get("config_hash") != config_hash(cfg, MODEL_SECTIONS) \
-            or stored != current:
-        diffs = _diff(stored, current) or ["the stored config hash differs"]
+    if stored != current:
+        diffs = _diff(stored, current)
         raise ConfigError(f"checkpoint {path} was trained for another configuration: " + "; ".join(diffs))
     decoded = dict(meta)
     decoded.update(dims=stored_dims, config=stored_cfg, info=info)

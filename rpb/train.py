@@ -106,9 +106,9 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         threads, unroll)
     out : output folder
     resume : continue from ``out/last.safetensors``
-    init : start from the weights of this checkpoint (fine-tuning; same drive, controller and rpb
-        sections, the loss may differ)
-        instead of the seeded initialisation, with a fresh optimizer and schedule
+    init : start from the weights of this checkpoint instead of the seeded initialisation, with a
+        fresh optimizer and schedule (fine-tuning; same drive, controller and rpb sections, the loss
+        may differ)
     epochs : stop after this many epochs in all (default ``train.epochs``); the learning-rate
         schedule stays the one of ``train.epochs`` (of the original run when resuming)
     compile : ``torch.compile`` the step (fast; off in tests, where compiling costs more than it saves)
