@@ -240,7 +240,23 @@ class RenParams(_Section):
     mlp_hidden: int = _f(10, "posint", "MLP hidden width (two hidden layers)")
     eps: float = _f(1e-3, "pos", "H = X'X + eps I")
     init_std: float = _f(0.1, "pos", "std of the initial free parameters")
+    init: str = _f("random", "str", "REN initialisation: 'random' (every free parameter ~ init_std N(0, 1)) or "
+                   "'slow' (low-pass filters with time constants of slow_tau_min..slow_tau_max steps; "
+                   "rpb.ren.ContractingREN)")
+    slow_tau_min: float = _f(10.0, "pos", "'slow' init: shortest REN time constant, steps")
+    slow_tau_max: float = _f(400.0, "pos", "'slow' init: longest REN time constant, steps")
+    slow_std: float = _f(2e-3, "pos", "'slow' init: std of the random part of X and Y")
     hold_max: int = _f(80, "posint", "max steps sigma is held after the fault clears")
+
+    def _check(self) -> None:
+        if self.init not in ("random", "slow"):
+            raise ConfigError(f"rpb.init = {self.init!r} is invalid: must be 'random' or 'slow'")
+        if self.slow_tau_min > self.slow_tau_max:
+            raise ConfigError(f"rpb.slow_tau_min = {self.slow_tau_min} is invalid: must be <= rpb.slow_tau_max "
+                              f"= {self.slow_tau_max}")
+        if math.exp(-1.0 / self.slow_tau_max) >= 1.0 - self.eps:
+            raise ConfigError(f"rpb.slow_tau_max = {self.slow_tau_max} is invalid: its pole exp(-1/tau) must be "
+                              f"< 1 - rpb.eps = {1.0 - self.eps} (else H = X'X + eps I has no such X)")
 
 
 @dataclass(frozen=True)

@@ -29,12 +29,13 @@ certificate covers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RenMatrices", "ContractingREN", "Equilibrium", "ren_pre", "ren_post", "ren_step"]
+__all__ = ["RenMatrices", "ContractingREN", "slow_poles", "slow_X", "Equilibrium", "ren_pre", "ren_post", "ren_step"]
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,27 @@ class RenMatrices:
         return (self.pre, self.D11, self.post)
 
 
+def slow_poles(n: int, tau_min: float, tau_max: float) -> Tensor:
+    """(n,) poles ``a_k = exp(-1 / tau_k)``, ``tau_k`` log-spaced over ``[tau_min, tau_max]`` steps."""
+    tau = torch.logspace(math.log10(tau_min), math.log10(tau_max), n, dtype=torch.float64)
+    return torch.exp(-1.0 / tau)
+
+
+def slow_X(a: Tensor, n_neurons: int, eps: float) -> Tensor:
+    """The ``X`` whose ``H = X'X + eps I`` gives ``E = I``, ``F = diag(a)``, ``Lambda = I`` and
+    ``B1 = C1 = D11 = 0``: n decoupled first-order filters with the poles ``a`` (each ``|a_k| < 1 - eps``).
+
+    ``H`` is ``I`` but for ``H22 = 2 I`` and ``H31 = H13 = diag(a)``; ``X`` is its Cholesky factor
+    (of ``H - eps I``), transposed.
+    """
+    n, q = a.shape[0], n_neurons
+    H = torch.eye(2 * n + q, dtype=a.dtype)
+    H[n:n + q, n:n + q] *= 2.0
+    H[n + q:, :n] = torch.diag(a)
+    H[:n, n + q:] = torch.diag(a)
+    return torch.linalg.cholesky(H - eps * torch.eye(2 * n + q, dtype=a.dtype)).T
+
+
 class ContractingREN(nn.Module):
     """Contracting REN with the direct parametrisation of Revay et al. (2023), Section V.
 
@@ -66,10 +88,17 @@ class ContractingREN(nn.Module):
     init_std : standard deviation of the initial free parameters
     generator : RNG of the initialisation (reproducible for a seed)
     dtype : parameter dtype (float64 throughout the project)
+    slow : ``(tau_min, tau_max, std)`` or None. With it, ``X`` starts at :func:`slow_X` of
+        :func:`slow_poles` plus ``std`` times the random draw (``Y`` is the draw times ``std``) and each row
+        of ``B2`` is scaled by ``1 - a_k``: the REN starts as low-pass filters of unit DC gain with time
+        constants of ``tau_min`` to ``tau_max`` steps. The random init (None) gives time constants of a
+        few steps, and training from it keeps them there: a state that must ramp over a fault of
+        hundreds of steps is then out of reach. Contraction holds either way (``H > 0`` by construction).
     """
 
     def __init__(self, n_in: int, n_out: int, n_states: int, n_neurons: int, eps: float, init_std: float,
-                 generator: torch.Generator, dtype: torch.dtype = torch.float64) -> None:
+                 generator: torch.Generator, dtype: torch.dtype = torch.float64,
+                 slow: tuple[float, float, float] | None = None) -> None:
         super().__init__()
         n, q = n_states, n_neurons
         self.n_in, self.n_out, self.n_states, self.n_neurons, self.eps = n_in, n_out, n, q, eps
@@ -84,6 +113,13 @@ class ContractingREN(nn.Module):
         self.D21 = free(n_out, q)
         self.D22 = free(n_out, n_in)
         self.D12 = free(q, n_in)
+        if slow is not None:
+            tau_min, tau_max, std = slow
+            a = slow_poles(n, tau_min, tau_max)
+            with torch.no_grad():
+                self.X.copy_(slow_X(a, q, eps) + (std / init_std) * self.X)
+                self.Y.mul_(std / init_std)
+                self.B2.mul_((1.0 - a)[:, None].to(dtype))
 
     def lmi_blocks(self) -> dict[str, Tensor]:
         """The implicit-form matrices ``E, F, B1, P, C1, Lambda (q,), D11`` and ``H`` itself."""

@@ -1,11 +1,13 @@
 """M_2 and M_inf: the REN's certificate, contraction, decay, the exact equilibrium layer; the MLP's bound."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
 
 from rpb.mlp import BoundedMLP
-from rpb.ren import ContractingREN, Equilibrium, ren_step
+from rpb.ren import ContractingREN, Equilibrium, ren_step, slow_poles
 
 
 def make_ren(seed, n=6, q=5, n_in=3, n_out=2, std=0.5):
@@ -91,3 +93,27 @@ def test_mlp_output_bounded_by_construction():
         out = mlp(z)
     assert out.shape == (2, 1000)
     assert np.all(np.abs(out.numpy()) <= 1.0)
+
+
+def test_slow_init_gives_the_prescribed_poles_and_stays_contracting():
+    n, q, eps = 8, 6, 1e-3
+    a = slow_poles(n, 10.0, 400.0)
+    tau = -1.0 / torch.log(a)
+    assert torch.allclose(tau[[0, -1]], torch.tensor([10.0, 400.0], dtype=tau.dtype))
+    assert torch.allclose(tau[1:] / tau[:-1], (tau[1] / tau[0]).expand(n - 1))  # log-spaced
+    gen = torch.Generator().manual_seed(0)
+    exact = ContractingREN(3, 2, n, q, eps, 0.5, gen, slow=(10.0, 400.0, 1e-12))
+    with torch.no_grad():
+        m, b = exact.matrices(), exact.lmi_blocks()
+        # E = I, F = diag(a): n decoupled filters; neither the neurons nor the state feed each other
+        assert torch.allclose(m.post[2:, :n], torch.diag(a), atol=1e-9)
+        assert torch.abs(b["B1"]).max() < 1e-9 and torch.abs(b["C1"]).max() < 1e-9
+        # unit DC gain: B2 is scaled by 1 - a, so x settles at the input for a constant input
+        gain = torch.linalg.solve(torch.eye(n, dtype=a.dtype) - m.post[2:, :n], m.post[2:, n + q:])
+        assert torch.allclose(gain, exact.B2 / (1 - a)[:, None], atol=1e-7)
+    ren = ContractingREN(3, 2, n, q, eps, 0.5, torch.Generator().manual_seed(1), slow=(10.0, 400.0, 2e-3))
+    with torch.no_grad():
+        M = contraction_lmi(ren)
+        assert torch.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
+        poles = torch.linalg.eigvals(ren.matrices().post[2:, :n]).abs()
+    assert poles.max() > math.exp(-1.0 / 50.0)  # slow modes survive the random part
