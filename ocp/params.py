@@ -240,23 +240,7 @@ class RenParams(_Section):
     mlp_hidden: int = _f(10, "posint", "MLP hidden width (two hidden layers)")
     eps: float = _f(1e-3, "pos", "H = X'X + eps I")
     init_std: float = _f(0.1, "pos", "std of the initial free parameters")
-    init: str = _f("random", "str", "REN initialisation: 'random' (every free parameter ~ init_std N(0, 1)) or "
-                   "'slow' (low-pass filters with time constants of slow_tau_min..slow_tau_max steps; "
-                   "rpb.ren.ContractingREN)")
-    slow_tau_min: float = _f(10.0, "pos", "'slow' init: shortest REN time constant, steps")
-    slow_tau_max: float = _f(400.0, "pos", "'slow' init: longest REN time constant, steps")
-    slow_std: float = _f(2e-3, "pos", "'slow' init: std of the random part of X and Y")
     hold_max: int = _f(80, "posint", "max steps sigma is held after the fault clears")
-
-    def _check(self) -> None:
-        if self.init not in ("random", "slow"):
-            raise ConfigError(f"rpb.init = {self.init!r} is invalid: must be 'random' or 'slow'")
-        if self.slow_tau_min > self.slow_tau_max:
-            raise ConfigError(f"rpb.slow_tau_min = {self.slow_tau_min} is invalid: must be <= rpb.slow_tau_max "
-                              f"= {self.slow_tau_max}")
-        if math.exp(-1.0 / self.slow_tau_max) >= 1.0 - self.eps:
-            raise ConfigError(f"rpb.slow_tau_max = {self.slow_tau_max} is invalid: its pole exp(-1/tau) must be "
-                              f"< 1 - rpb.eps = {1.0 - self.eps} (else H = X'X + eps I has no such X)")
 
 
 @dataclass(frozen=True)
@@ -275,10 +259,21 @@ class TrainParams(_Section):
     n_val: int = _f(20, "posint", "held-out samples used for validation")
     threads: int = _f(1, "posint", "torch intra-op threads")
     unroll: int = _f(4, "posint", "closed-loop steps per compiled call (must divide the horizon, else 1)")
+    ren_init: str = _f("random", "str", "how a run from scratch starts the REN: 'random' (every free parameter "
+                       "~ rpb.init_std N(0, 1)) or 'slow' (low-pass filters with time constants of ren_tau_min.."
+                       "ren_tau_max steps; rpb.ren.ContractingREN)")
+    ren_tau_min: float = _f(10.0, "pos", "'slow' init: shortest REN time constant, steps")
+    ren_tau_max: float = _f(400.0, "pos", "'slow' init: longest REN time constant, steps")
+    ren_slow_std: float = _f(2e-3, "pos", "'slow' init: std of the random part of X and Y")
 
     def _check(self) -> None:
         if self.lr_schedule not in ("constant", "cosine"):
             raise ConfigError(f"train.lr_schedule = {self.lr_schedule!r} is invalid: must be 'constant' or 'cosine'")
+        if self.ren_init not in ("random", "slow"):
+            raise ConfigError(f"train.ren_init = {self.ren_init!r} is invalid: must be 'random' or 'slow'")
+        if self.ren_tau_min > self.ren_tau_max:
+            raise ConfigError(f"train.ren_tau_min = {self.ren_tau_min} is invalid: must be <= train.ren_tau_max "
+                              f"= {self.ren_tau_max}")
 
 
 @dataclass(frozen=True)
@@ -344,6 +339,12 @@ class Config:
     train: TrainParams = field(default_factory=TrainParams)
     ocp: OcpParams = field(default_factory=OcpParams)
     mpc: MpcParams = field(default_factory=MpcParams)
+
+    def __post_init__(self) -> None:
+        tau, eps = self.train.ren_tau_max, self.rpb.eps
+        if math.exp(-1.0 / tau) >= 1.0 - eps:
+            raise ConfigError(f"train.ren_tau_max = {tau} is invalid: its pole exp(-1/tau) must be < 1 - rpb.eps "
+                              f"= {1.0 - eps} (else H = X'X + eps I has no such X)")
 
     def to_dict(self) -> dict[str, dict[str, Any]]:
         return {name: dataclasses.asdict(getattr(self, name)) for name in _SECTIONS}

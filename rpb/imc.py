@@ -98,7 +98,8 @@ class RpbModel(nn.Module):
         super().__init__()
         r = cfg.rpb
         gen = torch.Generator().manual_seed(seed)
-        slow = (r.slow_tau_min, r.slow_tau_max, r.slow_std) if r.init == "slow" else None
+        t = cfg.train
+        slow = (t.ren_tau_min, t.ren_tau_max, t.ren_slow_std) if t.ren_init == "slow" else None
         self.ren = ContractingREN(N_REN_IN, 2, r.n_states, r.n_neurons, r.eps, r.init_std, gen, slow=slow)
         self.mlp = BoundedMLP((N_MLP_IN, r.mlp_hidden, r.mlp_hidden, 2), r.init_std, gen)
 

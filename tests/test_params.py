@@ -6,8 +6,8 @@ import math
 import pytest
 
 from afe.cli import main
-from ocp.params import (Config, ConfigError, ControllerParams, DriveParams, RenParams, ScenarioParams, load_config,
-                        save_config)
+from ocp.params import (Config, ConfigError, ControllerParams, DriveParams, RenParams, ScenarioParams, TrainParams,
+                        load_config, save_config)
 from ocp.scenarios import Fault, Profile, parse_profile
 
 
@@ -110,10 +110,11 @@ def test_simulate_cli_writes_and_refuses_overwrite(tmp_path, capsys):
     assert "exists; use --force" in capsys.readouterr().err
 
 
-def test_rpb_init_choices_are_checked():
-    with pytest.raises(ConfigError, match=r"rpb\.init = 'fast' is invalid: must be 'random' or 'slow'"):
-        RenParams(init="fast")
-    with pytest.raises(ConfigError, match=r"rpb\.slow_tau_min = 500.0 is invalid: must be <= rpb\.slow_tau_max"):
-        RenParams(slow_tau_min=500.0)
-    with pytest.raises(ConfigError, match=r"rpb\.slow_tau_max = 5000.0 is invalid: its pole .* < 1 - rpb\.eps"):
-        RenParams(slow_tau_max=5000.0)
+def test_ren_init_choices_are_checked():
+    with pytest.raises(ConfigError, match=r"train\.ren_init = 'fast' is invalid: must be 'random' or 'slow'"):
+        TrainParams(ren_init="fast")
+    with pytest.raises(ConfigError, match=r"train\.ren_tau_min = 500.0 is invalid: must be <= train\.ren_tau_max"):
+        TrainParams(ren_tau_min=500.0)
+    with pytest.raises(ConfigError, match=r"train\.ren_tau_max = 5000.0 is invalid: its pole .* < 1 - rpb\.eps"):
+        Config(train=TrainParams(ren_tau_max=5000.0, ren_tau_min=5000.0))
+    Config(train=TrainParams(ren_tau_max=5000.0, ren_tau_min=5000.0), rpb=RenParams(eps=1e-4))  # a smaller eps admits it
