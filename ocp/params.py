@@ -241,6 +241,8 @@ class RenParams(_Section):
     eps: float = _f(1e-3, "pos", "H = X'X + eps I")
     init_std: float = _f(0.1, "pos", "std of the initial free parameters")
     hold_max: int = _f(80, "posint", "max steps sigma is held after the fault clears")
+    gamma: float = _f(0.0, "nonneg", "0: the contracting REN only (rpb.ren.ContractingREN, the paper); > 0: the "
+                      "REN also has this l2 gain bound, |y|_2 <= gamma |u|_2 from zero state (rpb.ren.L2GainREN)")
 
 
 @dataclass(frozen=True)
@@ -261,7 +263,7 @@ class TrainParams(_Section):
     unroll: int = _f(4, "posint", "closed-loop steps per compiled call (must divide the horizon, else 1)")
     ren_init: str = _f("random", "str", "how a run from scratch starts the REN: 'random' (every free parameter "
                        "~ rpb.init_std N(0, 1)) or 'slow' (low-pass filters with time constants of ren_tau_min.."
-                       "ren_tau_max steps; rpb.ren.ContractingREN)")
+                       "ren_tau_max steps; rpb.ren.ContractingREN, so rpb.gamma = 0 only)")
     ren_tau_min: float = _f(10.0, "pos", "'slow' init: shortest REN time constant, steps")
     ren_tau_max: float = _f(400.0, "pos", "'slow' init: longest REN time constant, steps")
     ren_slow_std: float = _f(2e-3, "pos", "'slow' init: std of the random part of X and Y")
@@ -341,6 +343,9 @@ class Config:
     mpc: MpcParams = field(default_factory=MpcParams)
 
     def __post_init__(self) -> None:
+        if self.train.ren_init == "slow" and self.rpb.gamma > 0:
+            raise ConfigError(f"train.ren_init = 'slow' is invalid with rpb.gamma = {self.rpb.gamma}: the slow "
+                              "init is defined for the contracting REN only (rpb.gamma = 0)")
         tau, eps = self.train.ren_tau_max, self.rpb.eps
         if math.exp(-1.0 / tau) >= 1.0 - eps:
             raise ConfigError(f"train.ren_tau_max = {tau} is invalid: its pole exp(-1/tau) must be < 1 - rpb.eps "

@@ -7,7 +7,10 @@ dimensions, the config hash of the sections the controller depends on
 (``drive``, ``controller``, ``loss``, ``rpb``) with those sections in full
 (so that a mismatch can be named), the package version and the training
 seeds. Loading checks all of it and raises :class:`ocp.params.ConfigError`
-(a ValueError) naming what does not match.
+(a ValueError) naming what does not match. A key that the stored sections
+lack was added to the config after the checkpoint was written and counts as
+its default (a new key's default keeps the earlier model, e.g. ``rpb.gamma =
+0``: the contracting REN).
 """
 
 from __future__ import annotations
@@ -119,7 +122,8 @@ def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIO
     if bad:
         raise ConfigError(f"checkpoint {path} has other model dimensions (rpb section): " + "; ".join(bad))
     current = {k: v for k, v in cfg.to_dict().items() if k in sections}
-    stored = {k: v for k, v in stored_cfg.items() if k in sections}
+    defaults = Config().to_dict()
+    stored = {k: {**defaults.get(k, {}), **v} for k, v in stored_cfg.items() if k in sections}
     if stored != current:
         diffs = _diff(stored, current)
         raise ConfigError(f"checkpoint {path} was trained for another configuration: " + "; ".join(diffs))

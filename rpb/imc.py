@@ -7,7 +7,8 @@ prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
   is the benchmark closed loop driven by the *nominal* grid voltage. In
   nominal operation ``d = d_nom`` bit for bit, so ``p_hat`` is exactly 0.
 - ``sigma_t`` (:func:`window`) from the measured grid voltage.
-- ``M_2`` (the contracting REN, zero initial state) sees
+- ``M_2`` (the contracting REN, or with ``rpb.gamma > 0`` the REN with that
+  l_2 gain bound; zero initial state) sees
   ``[p_hat_t / eta_base (10), sigma_t [v_dc/v_ref, i_g/i_max, v_g/V_g] (5)]``.
 - ``M_inf`` (the bounded MLP) sees ``[v_g/V_g (2), v_dc/v_ref, i_g/i_max (2),
   tau_l/tau_max]``. Choice where the paper is vague: it lists
@@ -40,7 +41,7 @@ from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
 
 from .mlp import BoundedMLP, mlp_forward
-from .ren import ContractingREN, Equilibrium, RenMatrices, ren_step
+from .ren import ContractingREN, Equilibrium, L2GainREN, RenMatrices, ren_step
 
 __all__ = ["N_REN_IN", "N_MLP_IN", "state_base", "window", "RpbModel", "Batch", "make_batch", "make_step",
            "Rollout", "rollout"]
@@ -89,18 +90,24 @@ def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
 
 
 class RpbModel(nn.Module):
-    """``M_2`` (contracting REN, 15 -> 2) and ``M_inf`` (bounded MLP, 6 -> hidden -> hidden -> 2).
+    """``M_2`` (REN, 15 -> 2) and ``M_inf`` (bounded MLP, 6 -> hidden -> hidden -> 2).
 
-    Initialised from ``torch.Generator().manual_seed(seed)``.
+    The REN is a :class:`~rpb.ren.ContractingREN` for ``rpb.gamma = 0`` (the default) and an
+    :class:`~rpb.ren.L2GainREN` with the gain bound ``rpb.gamma`` otherwise. Initialised from
+    ``torch.Generator().manual_seed(seed)``.
     """
 
     def __init__(self, cfg: Config, seed: int) -> None:
         super().__init__()
         r = cfg.rpb
         gen = torch.Generator().manual_seed(seed)
-        t = cfg.train
-        slow = (t.ren_tau_min, t.ren_tau_max, t.ren_slow_std) if t.ren_init == "slow" else None
-        self.ren = ContractingREN(N_REN_IN, 2, r.n_states, r.n_neurons, r.eps, r.init_std, gen, slow=slow)
+        self.ren: ContractingREN | L2GainREN
+        if r.gamma > 0:
+            self.ren = L2GainREN(N_REN_IN, 2, r.n_states, r.n_neurons, r.eps, r.init_std, gen, gamma=r.gamma)
+        else:
+            t = cfg.train
+            slow = (t.ren_tau_min, t.ren_tau_max, t.ren_slow_std) if t.ren_init == "slow" else None
+            self.ren = ContractingREN(N_REN_IN, 2, r.n_states, r.n_neurons, r.eps, r.init_std, gen, slow=slow)
         self.mlp = BoundedMLP((N_MLP_IN, r.mlp_hidden, r.mlp_hidden, 2), r.init_std, gen)
 
 

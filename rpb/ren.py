@@ -25,17 +25,26 @@ input is.
 
 The output at t uses the state at t (``y_t`` from ``x_t``), the form the
 certificate covers.
+
+:class:`L2GainREN` is the robust parametrisation of the same section for
+the supply ``(Q, S, R) = (-(1/gamma) I, 0, gamma I)``: ``D22`` is derived
+(norm < gamma) and ``H`` gains a correction term, so that the REN is
+contracting *and* has the l_2 gain bound ``|y|_2 <= gamma |u|_2`` from zero
+state. Both share the split of ``H`` (:func:`h_blocks`) and the explicit
+form (:func:`explicit_matrices`).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import torch
 from torch import Tensor, nn
 
-__all__ = ["RenMatrices", "ContractingREN", "slow_poles", "slow_X", "Equilibrium", "ren_pre", "ren_post", "ren_step"]
+__all__ = ["RenMatrices", "h_blocks", "explicit_matrices", "ContractingREN", "L2GainREN", "slow_poles", "slow_X",
+           "Equilibrium", "ren_pre", "ren_post", "ren_step"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +63,42 @@ class RenMatrices:
 
     def as_tuple(self) -> tuple[Tensor, Tensor, Tensor]:
         return (self.pre, self.D11, self.post)
+
+
+def h_blocks(H: Tensor, Y: Tensor) -> dict[str, Tensor]:
+    """The implicit-form matrices of Section V from ``H`` and the free ``Y``.
+
+    Parameters
+    ----------
+    H : (2n+q, 2n+q) symmetric positive definite, blocks n, q, n
+    Y : (n, n)
+
+    Returns
+    -------
+    ``H`` itself and ``E`` (n, n), ``F`` (n, n), ``B1`` (n, q), ``P`` (n, n), ``C1`` (q, n),
+    ``Lambda`` (q,) and ``D11`` (q, q, strictly lower triangular).
+    """
+    n = Y.shape[0]
+    q = H.shape[0] - 2 * n
+    H11, H21, H22 = H[:n, :n], H[n:n + q, :n], H[n:n + q, n:n + q]
+    H31, H32, P = H[n + q:, :n], H[n + q:, n:n + q], H[n + q:, n + q:]
+    E = 0.5 * (H11 + P + Y - Y.T)
+    return {"H": H, "E": E, "F": H31, "B1": H32, "P": P, "C1": -H21,
+            "Lambda": 0.5 * torch.diagonal(H22), "D11": -torch.tril(H22, -1)}
+
+
+def explicit_matrices(b: dict[str, Tensor], B2: Tensor, C2: Tensor, D21: Tensor, D22: Tensor,
+                      D12: Tensor) -> RenMatrices:
+    """The explicit form of one rollout from the blocks of :func:`h_blocks` and the other matrices.
+
+    ``B2`` (n, m), ``C2`` (p, n), ``D21`` (p, q), ``D22`` (p, m), ``D12`` (q, m); differentiable in all.
+    """
+    # one solve for [F, B1, B2]: E is invertible because E + E' > P > 0 (H > 0)
+    sol = torch.linalg.solve(b["E"], torch.cat([b["F"], b["B1"], B2], dim=1))
+    inv_lam = (1.0 / b["Lambda"])[:, None]
+    pre = inv_lam * torch.cat([b["C1"], D12], dim=1)
+    post = torch.cat([torch.cat([C2, D21, D22], dim=1), sol], dim=0)
+    return RenMatrices(pre=pre, D11=inv_lam * b["D11"], post=post)
 
 
 def slow_poles(n: int, tau_min: float, tau_max: float) -> Tensor:
@@ -75,6 +120,11 @@ def slow_X(a: Tensor, n_neurons: int, eps: float) -> Tensor:
     H[n + q:, :n] = torch.diag(a)
     H[:n, n + q:] = torch.diag(a)
     return torch.linalg.cholesky(H - eps * torch.eye(2 * n + q, dtype=a.dtype)).T
+
+
+def _free(std: float, generator: torch.Generator, dtype: torch.dtype, *shape: int) -> nn.Parameter:
+    """A free parameter drawn as ``std`` N(0, 1), in the generator's order of calls."""
+    return nn.Parameter(std * torch.randn(*shape, generator=generator, dtype=dtype))
 
 
 class ContractingREN(nn.Module):
@@ -102,10 +152,7 @@ class ContractingREN(nn.Module):
         super().__init__()
         n, q = n_states, n_neurons
         self.n_in, self.n_out, self.n_states, self.n_neurons, self.eps = n_in, n_out, n, q, eps
-
-        def free(*shape: int) -> nn.Parameter:
-            return nn.Parameter(init_std * torch.randn(*shape, generator=generator, dtype=dtype))
-
+        free = partial(_free, init_std, generator, dtype)
         self.X = free(2 * n + q, 2 * n + q)
         self.Y = free(n, n)
         self.B2 = free(n, n_in)
@@ -122,25 +169,99 @@ class ContractingREN(nn.Module):
                 self.B2.mul_((1.0 - a)[:, None].to(dtype))
 
     def lmi_blocks(self) -> dict[str, Tensor]:
-        """The implicit-form matrices ``E, F, B1, P, C1, Lambda (q,), D11`` and ``H`` itself."""
-        n, q = self.n_states, self.n_neurons
-        eye = torch.eye(2 * n + q, dtype=self.X.dtype)
-        H = self.X.T @ self.X + self.eps * eye
-        H11, H21, H22 = H[:n, :n], H[n:n + q, :n], H[n:n + q, n:n + q]
-        H31, H32, P = H[n + q:, :n], H[n + q:, n:n + q], H[n + q:, n + q:]
-        E = 0.5 * (H11 + P + self.Y - self.Y.T)
-        return {"H": H, "E": E, "F": H31, "B1": H32, "P": P, "C1": -H21,
-                "Lambda": 0.5 * torch.diagonal(H22), "D11": -torch.tril(H22, -1)}
+        """The implicit-form matrices ``E, F, B1, P, C1, Lambda (q,), D11`` and ``H`` itself (:func:`h_blocks`)."""
+        eye = torch.eye(2 * self.n_states + self.n_neurons, dtype=self.X.dtype)
+        return h_blocks(self.X.T @ self.X + self.eps * eye, self.Y)
+
+    def matrices(self) -> RenMatrices:
+        """Explicit-form matrices, built once per rollout (differentiable in the parameters)."""
+        return explicit_matrices(self.lmi_blocks(), self.B2, self.C2, self.D21, self.D22, self.D12)
+
+
+class L2GainREN(nn.Module):
+    """REN with the l_2 gain bound ``gamma``: Revay et al. (2023), Section V, the robust parametrisation
+    for ``(Q, S, R) = (-(1/gamma) I, 0, gamma I)``.
+
+    From zero state, ``sum_t |y_t|^2 <= gamma^2 sum_t |u_t|^2`` for every input sequence, and the REN is
+    contracting, for every value of the free parameters ``X`` ((2n+q) x (2n+q)), ``Y`` (n x n), ``B2``,
+    ``C2``, ``D21``, ``D12`` (as in :class:`ContractingREN`) and ``X3``, ``Y3`` (d x d), ``Z3``
+    (|p - m| x d), d = min(m, p). ``D22`` is not free but derived:
+
+        M = X3'X3 + Y3 - Y3' + Z3'Z3 + eps I                                   (d x d)
+        N = [(I - M)(I + M)^-1; -2 Z3 (I + M)^-1]        if p >= m           (p x m)
+        N = [(I + M)^-1 (I - M), -2 (I + M)^-1 Z3']      if p < m
+        D22 = gamma N                                   (|N| < 1, a Cayley transform)
+
+    and, with ``G = [C2, D21, 0]`` (p x (2n+q)), ``K = [-C2'D22/gamma; -D21'D22/gamma - D12; B2]``
+    ((2n+q) x m) and ``R_cal = gamma I - D22'D22/gamma`` (m x m, > 0 because |D22| < gamma),
+
+        H = X'X + eps I + G'G/gamma + K R_cal^-1 K'
+
+    is split as in :class:`ContractingREN` (:func:`h_blocks`). By a Schur complement this ``H`` makes the
+    paper's robustness LMI hold (the dissipation inequality with the storage ``x'E'P^-1 E x``, the
+    multiplier ``Lambda`` of the tanh sector and the supply ``gamma |u|^2 - |y|^2 / gamma``). ``H`` is
+    still > 0 and still the contraction LMI of its blocks, so the REN is contracting as well.
+
+    Parameters
+    ----------
+    n_in, n_out, n_states, n_neurons, eps, init_std, generator, dtype : as in :class:`ContractingREN`
+    gamma : the l_2 gain bound (> 0)
+
+    ``X3`` starts at the identity plus the random draw (``Y3``, ``Z3``: the draw), so that ``D22``
+    starts near 0 (M near I), as in RobustNeuralNetworks.jl; from ``X3`` near 0, ``D22`` would start
+    at the gain bound, where ``R_cal`` is singular and ``H`` huge.
+    """
+
+    def __init__(self, n_in: int, n_out: int, n_states: int, n_neurons: int, eps: float, init_std: float,
+                 generator: torch.Generator, dtype: torch.dtype = torch.float64, *, gamma: float) -> None:
+        super().__init__()
+        if not gamma > 0:
+            raise ValueError(f"gamma = {gamma!r} must be > 0")
+        n, q, d = n_states, n_neurons, min(n_in, n_out)
+        self.n_in, self.n_out, self.n_states, self.n_neurons, self.eps = n_in, n_out, n, q, eps
+        self.gamma = float(gamma)
+        free = partial(_free, init_std, generator, dtype)
+        self.X = free(2 * n + q, 2 * n + q)
+        self.Y = free(n, n)
+        self.B2 = free(n, n_in)
+        self.C2 = free(n_out, n)
+        self.D21 = free(n_out, q)
+        self.D12 = free(q, n_in)
+        self.X3 = free(d, d)
+        self.Y3 = free(d, d)
+        self.Z3 = free(abs(n_out - n_in), d)
+        with torch.no_grad():
+            self.X3.add_(torch.eye(d, dtype=dtype))
+
+    def d22(self) -> Tensor:
+        """(p, m) feedthrough ``gamma N``, spectral norm < gamma."""
+        d = self.X3.shape[0]
+        eye = torch.eye(d, dtype=self.X3.dtype)
+        M = self.X3.T @ self.X3 + self.Y3 - self.Y3.T + self.Z3.T @ self.Z3 + self.eps * eye
+        if self.n_out >= self.n_in:
+            # [(I - M); -2 Z3] (I + M)^-1, as the solve (I + M)' N' = [(I - M); -2 Z3]'
+            N = torch.linalg.solve((eye + M).T, torch.cat([eye - M, -2.0 * self.Z3], dim=0).T).T
+        else:
+            N = torch.linalg.solve(eye + M, torch.cat([eye - M, -2.0 * self.Z3.T], dim=1))
+        return self.gamma * N
+
+    def lmi_blocks(self) -> dict[str, Tensor]:
+        """The blocks of :func:`h_blocks` of the corrected ``H``, plus the derived ``D22`` (p, m)."""
+        n, g = self.n_states, self.gamma
+        D22 = self.d22()
+        G = torch.cat([self.C2, self.D21, self.C2.new_zeros(self.n_out, n)], dim=1)
+        K = torch.cat([-self.C2.T @ D22 / g, -self.D21.T @ D22 / g - self.D12, self.B2], dim=0)
+        R_cal = g * torch.eye(self.n_in, dtype=D22.dtype) - D22.T @ D22 / g
+        # K R_cal^-1 K' as V'V with R_cal = L L', V = L^-1 K': symmetric and PSD to rounding
+        V = torch.linalg.solve_triangular(torch.linalg.cholesky(R_cal), K.T, upper=False)
+        eye = torch.eye(K.shape[0], dtype=self.X.dtype)
+        H = self.X.T @ self.X + self.eps * eye + G.T @ G / g + V.T @ V
+        return {**h_blocks(H, self.Y), "D22": D22}
 
     def matrices(self) -> RenMatrices:
         """Explicit-form matrices, built once per rollout (differentiable in the parameters)."""
         b = self.lmi_blocks()
-        # one solve for [F, B1, B2]: E is invertible because E + E' > P > 0 (H > 0)
-        sol = torch.linalg.solve(b["E"], torch.cat([b["F"], b["B1"], self.B2], dim=1))
-        inv_lam = (1.0 / b["Lambda"])[:, None]
-        pre = inv_lam * torch.cat([b["C1"], self.D12], dim=1)
-        post = torch.cat([torch.cat([self.C2, self.D21, self.D22], dim=1), sol], dim=0)
-        return RenMatrices(pre=pre, D11=inv_lam * b["D11"], post=post)
+        return explicit_matrices(b, self.B2, self.C2, self.D21, b["D22"], self.D12)
 
 
 def _forward_kernel(b: Tensor, D11: Tensor) -> Tensor:

@@ -118,3 +118,11 @@ def test_ren_init_choices_are_checked():
     with pytest.raises(ConfigError, match=r"train\.ren_tau_max = 5000.0 is invalid: its pole .* < 1 - rpb\.eps"):
         Config(train=TrainParams(ren_tau_max=5000.0, ren_tau_min=5000.0))
     Config(train=TrainParams(ren_tau_max=5000.0, ren_tau_min=5000.0), rpb=RenParams(eps=1e-4))  # a smaller eps admits it
+
+
+def test_rpb_gamma_is_checked():
+    assert RenParams().gamma == 0.0  # the contracting REN of the paper
+    with pytest.raises(ConfigError, match=r"rpb\.gamma = -1\.0 is invalid: must be >= 0"):
+        RenParams(gamma=-1.0)
+    with pytest.raises(ConfigError, match=r"train\.ren_init = 'slow' is invalid with rpb\.gamma = 0\.5"):
+        Config(rpb=RenParams(gamma=0.5), train=TrainParams(ren_init="slow"))

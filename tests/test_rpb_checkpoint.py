@@ -83,3 +83,32 @@ def test_shipped_checkpoint_matches_the_paper_preset():
     assert ckpt.meta["dims"] == checkpoint.dims(Config())
     info = json.loads((SHIPPED.with_suffix(".json")).read_text())
     assert info["command"].startswith("afe train")
+
+
+def test_gain_ren_round_trip_and_gamma_mismatch_is_named(tmp_path):
+    cfg = Config(rpb=RenParams(n_states=4, n_neurons=3, gamma=0.5))
+    model = RpbModel(cfg, seed=3)
+    path = checkpoint.save(tmp_path / "g.safetensors", cfg, model)
+    loaded = checkpoint.load_model(path, cfg)
+    assert loaded.ren.gamma == 0.5
+    for a, b in zip(model.ren.matrices().as_tuple(), loaded.ren.matrices().as_tuple()):
+        assert torch.equal(a, b)
+    with pytest.raises(ConfigError, match=r"rpb\.gamma = 0\.5 in the checkpoint, 0\.0 in the config"):
+        checkpoint.load_model(path, SMALL)
+
+
+def test_key_missing_from_an_older_checkpoint_counts_as_its_default(tmp_path, saved):
+    path, _ = saved
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata()
+        tensors = {k: f.get_tensor(k) for k in f.keys()}
+    stored = json.loads(meta["config"])
+    del stored["rpb"]["gamma"]  # written before rpb.gamma existed
+    old = tmp_path / "old.safetensors"
+    save_file(tensors, str(old), metadata={**meta, "config": json.dumps(stored)})
+    checkpoint.load_model(old, SMALL)
+    with pytest.raises(ConfigError, match=r"rpb\.gamma = 0\.0 in the checkpoint, 0\.5 in the config"):
+        checkpoint.load_model(old, Config(rpb=RenParams(n_states=4, n_neurons=3, gamma=0.5)))

@@ -1,17 +1,21 @@
 """The CasADi rebuild gives the torch controller's u and trajectory to 1e-9 relative (float64)."""
 
 import numpy as np
+import pytest
 import torch
 
 from ocp.params import Config, RenParams
 from ocp.scenarios import phase_drop
 from rpb.export import run_rpb
 from rpb.imc import RpbModel, make_batch, make_step, rollout
+from rpb.ren import ContractingREN, L2GainREN
 
 
-def test_torch_and_casadi_agree_over_a_fault(eta0):
-    cfg = Config(rpb=RenParams(init_std=0.3))  # default dimensions, weights large enough to act strongly
+@pytest.mark.parametrize("gamma", [0.0, 1.0])  # the contracting REN; the L2-gain REN
+def test_torch_and_casadi_agree_over_a_fault(eta0, gamma):
+    cfg = Config(rpb=RenParams(init_std=0.3, gamma=gamma))  # default dimensions, weights large enough to act strongly
     model = RpbModel(cfg, seed=1)
+    assert isinstance(model.ren, L2GainREN if gamma > 0 else ContractingREN)
     prof = phase_drop(600, 100, 400, 0.8)
     with torch.no_grad():
         r = rollout(model, make_batch(cfg, [prof], eta0), make_step(cfg), keep=True)

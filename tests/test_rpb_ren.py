@@ -1,4 +1,5 @@
-"""M_2 and M_inf: the REN's certificate, contraction, decay, the exact equilibrium layer; the MLP's bound."""
+"""M_2 and M_inf: the REN's certificate, contraction, decay, the exact equilibrium layer; the MLP's bound;
+the L2-gain REN's robustness LMI, gain bound and contraction."""
 
 import math
 
@@ -7,7 +8,7 @@ import pytest
 import torch
 
 from rpb.mlp import BoundedMLP
-from rpb.ren import ContractingREN, Equilibrium, ren_step, slow_poles
+from rpb.ren import ContractingREN, Equilibrium, L2GainREN, ren_step, slow_poles
 
 
 def make_ren(seed, n=6, q=5, n_in=3, n_out=2, std=0.5):
@@ -117,3 +118,103 @@ def test_slow_init_gives_the_prescribed_poles_and_stays_contracting():
         assert torch.linalg.eigvalsh(0.5 * (M + M.T)).min() > 0
         poles = torch.linalg.eigvals(ren.matrices().post[2:, :n]).abs()
     assert poles.max() > math.exp(-1.0 / 50.0)  # slow modes survive the random part
+
+
+# (n, q, m, p): the model's 15 -> 2 (p < m), p > m, p = m, and the default dimensions
+GAIN_DIMS = [(6, 5, 15, 2), (4, 3, 2, 3), (3, 4, 2, 2), (22, 22, 15, 2)]
+
+
+def make_gain_ren(seed, gamma, n=6, q=5, n_in=15, n_out=2, std=0.5):
+    return L2GainREN(n_in, n_out, n, q, 1e-3, std, torch.Generator().manual_seed(seed), gamma=gamma)
+
+
+def gain_lmi(ren, gamma):
+    """The robustness LMI of Revay et al. (2023) for (Q, S, R) = (-(1/gamma) I, 0, gamma I), assembled from
+    the derived implicit matrices, blocks (x, w, u, x_next).
+
+    The dissipation inequality ``V(x_next) - V(x) <= gamma |u|^2 - |y|^2 / gamma`` with the storage
+    ``V = x'E'P^-1 E x``, the tanh sector multiplier ``2 w'(Lambda v - Lambda w) >= 0`` and
+    ``E'P^-1 E >= E + E' - P``, Schur-complemented in P.
+    """
+    b = ren.lmi_blocks()
+    E, F, B1, P, C1, lam, D11, D22 = (b[k] for k in ("E", "F", "B1", "P", "C1", "Lambda", "D11", "D22"))
+    B2, C2, D21, D12 = ren.B2, ren.C2, ren.D21, ren.D12
+    n, m, p = F.shape[0], B2.shape[1], C2.shape[0]
+    W = 2 * torch.diag(lam) - D11 - D11.T
+
+    def zeros(r, c):
+        return torch.zeros(r, c, dtype=F.dtype)
+
+    L = torch.cat([torch.cat([E + E.T - P, -C1.T, zeros(n, m), F.T], 1),
+                   torch.cat([-C1, W, -D12, B1.T], 1),
+                   torch.cat([zeros(m, n), -D12.T, gamma * torch.eye(m, dtype=F.dtype), B2.T], 1),
+                   torch.cat([F, B1, B2, P], 1)], 0)
+    out = torch.cat([C2, D21, D22, zeros(p, n)], 1)  # y = C2 x + D21 w + D22 u
+    return L - out.T @ out / gamma
+
+
+@pytest.mark.parametrize("seed", range(3))
+@pytest.mark.parametrize("dims", GAIN_DIMS)
+@pytest.mark.parametrize("gamma", [0.1, 1.0, 10.0])
+def test_gain_lmi_holds_for_random_parameters(seed, dims, gamma):
+    n, q, m, p = dims
+    ren = make_gain_ren(seed, gamma, n, q, m, p, std=1.0)
+    with torch.no_grad():
+        M = gain_lmi(ren, gamma)
+        ev = torch.linalg.eigvalsh(0.5 * (M + M.T))
+        assert ev.min() >= -1e-12 * ev.abs().max()
+        # the check has teeth: the same matrices fail the LMI of half the gain
+        M_half = gain_lmi(ren, gamma / 2)
+        assert torch.linalg.eigvalsh(0.5 * (M_half + M_half.T)).min() < -1e-4
+        b = ren.lmi_blocks()
+        assert b["D22"].shape == (p, m) and torch.linalg.matrix_norm(b["D22"], 2) < gamma
+        assert torch.linalg.eigvalsh(b["H"]).min() > 0  # the contraction LMI (H itself) holds too
+        assert torch.all(torch.triu(b["D11"]) == 0) and torch.all(b["Lambda"] > 0)
+
+
+@pytest.mark.parametrize("gamma", [0.1, 1.0, 5.0])
+@pytest.mark.parametrize("seed", range(2))
+def test_gain_bound_on_random_inputs(gamma, seed):
+    ren = make_gain_ren(seed, gamma)
+    g = torch.Generator().manual_seed(50 + seed)
+    # white inputs over four decades of amplitude (tanh linear to saturated), half of them random walks
+    u = torch.randn(200, 15, 32, generator=g, dtype=torch.float64) * torch.logspace(-2, 2, 32, dtype=torch.float64)
+    u[:, :, 16:] = torch.cumsum(u[:, :, 16:], 0) / 10
+    with torch.no_grad():
+        _, y = rollout_ren(ren, torch.zeros(6, 32, dtype=torch.float64), u)
+    assert torch.all((y ** 2).sum((0, 1)) <= gamma ** 2 * (u ** 2).sum((0, 1)))
+
+
+@pytest.mark.parametrize("gamma", [0.1, 1.0])
+def test_gain_bound_against_gradient_ascent_on_the_input(gamma):
+    """Inputs tuned to maximise |y| / |u| come close to gamma but do not exceed it."""
+    ren = make_gain_ren(0, gamma).requires_grad_(False)
+    u = torch.randn(40, 15, 4, generator=torch.Generator().manual_seed(9), dtype=torch.float64)
+    u.requires_grad_(True)
+    opt = torch.optim.Adam([u], lr=0.05)
+    for _ in range(40):
+        _, y = rollout_ren(ren, torch.zeros(6, 4, dtype=torch.float64), u)
+        ratio = ((y ** 2).sum((0, 1)) / (u ** 2).sum((0, 1))).sqrt() / gamma
+        assert torch.all(ratio <= 1.0)
+        opt.zero_grad()
+        (-ratio.sum()).backward()
+        opt.step()
+    assert ratio.max() > 0.8
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_gain_ren_is_contracting(seed):
+    ren = make_gain_ren(seed, 0.5)
+    g = torch.Generator().manual_seed(100 + seed)
+    u = torch.randn(400, 15, 1, generator=g, dtype=torch.float64)
+    x0 = 3.0 * torch.randn(6, 2, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        xs, ys = rollout_ren(ren, x0, u.expand(-1, -1, 2).contiguous())
+    gap0 = (x0[:, 0] - x0[:, 1]).norm()
+    assert (xs[:, 0] - xs[:, 1]).norm() < 1e-6 * gap0
+    assert (ys[-1, :, 0] - ys[-1, :, 1]).abs().max() < 1e-6
+
+
+def test_gain_ren_rejects_a_nonpositive_gamma():
+    with pytest.raises(ValueError, match="gamma = 0.0 must be > 0"):
+        make_gain_ren(0, 0.0)
