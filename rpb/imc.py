@@ -30,6 +30,7 @@ from typing import Callable
 
 import numpy as np
 import torch
+import torch._functorch.config
 from torch import Tensor, nn
 
 from ocp.backends import TORCH
@@ -162,8 +163,10 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, equilibrium)
         mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         u = y * mlp_forward(list(mlp_layers), mlp_in)
-        # plant and internal model in one batched call: same state and u, real vs nominal grid
-        both = torch_step(torch.cat([eta, eta], 1).T, torch.cat([u, u], 1).T, torch.cat([d_t, dn_t], 1).T, cfg).T
+        # plant and internal model in one batched call: same state and u, real vs nominal grid;
+        # made contiguous again so that the next step reads feature rows, not strided columns
+        both = torch_step(torch.cat([eta, eta], 1).T, torch.cat([u, u], 1).T, torch.cat([d_t, dn_t], 1).T,
+                          cfg).T.contiguous()
         eta_next, hat_next = both.chunk(2, dim=1)
         terms = stage_terms(eta_next[1], norm2(TORCH, eta_next[2], eta_next[3]), cfg, TORCH)
         return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
@@ -177,7 +180,27 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
             total = total + terms
         return eta, hat, x, torch.stack(us), total
 
-    return torch.compile(step, dynamic=False, fullgraph=True) if compile else step
+    return _compiled(step) if compile else step
+
+
+def _compiled(step: StepFn) -> StepFn:
+    """``torch.compile`` of ``step``, its graphs partitioned with views recomputed in the backward.
+
+    The equilibrium recursions read every coefficient ``D11[i, j]`` as a
+    scalar view; by default the partitioner saves those views as q(q-1)/2
+    separate 0-d activations per call (231 for the default REN), whose
+    per-tensor bookkeeping cost more than all the equilibrium arithmetic.
+    Recomputed, the backward reads ``D11`` itself. The setting is read when a
+    graph is (re)compiled, i.e. inside a call.
+    """
+    compiled = torch.compile(step, dynamic=False, fullgraph=True)
+    recompute_views = torch._functorch.config.patch(recompute_views=True)
+
+    def call(*args: object) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        with recompute_views:
+            return compiled(*args)
+
+    return call
 
 
 @dataclass(frozen=True)
