@@ -191,9 +191,11 @@ def _compiled(step: StepFn) -> StepFn:
     separate 0-d activations per call (231 for the default REN), whose
     per-tensor bookkeeping cost more than all the equilibrium arithmetic.
     Recomputed, the backward reads ``D11`` itself. The setting is read when a
-    graph is (re)compiled, i.e. inside a call.
+    graph is (re)compiled, i.e. inside a call. The generated code skips its
+    size and stride asserts on ~140 tensors per call (dynamo's guards already
+    check the inputs; the backward's come from the forward graph).
     """
-    compiled = torch.compile(step, dynamic=False, fullgraph=True)
+    compiled = torch.compile(step, dynamic=False, fullgraph=True, options={"size_asserts": False})
     recompute_views = torch._functorch.config.patch(recompute_views=True)
 
     def call(*args: object) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
