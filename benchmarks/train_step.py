@@ -12,7 +12,10 @@ sample-steps per second of
   equilibrium layer, plain autograd, plant and internal model as two calls.
   Its per-step cost does not depend on the horizon, so it runs a shorter one;
 
-medians over ``--repeats``. The naive path also runs with 2 intra-op threads:
+medians over ``--repeats`` interleaved rounds (each round times every
+variant back to back and the speedup is the median of the per-round ratios,
+so a load that drifts on a shared machine cancels). The naive path also runs
+with 2 intra-op threads:
 torch's default on these 2-core machines, which the thread choice
 (``train.threads = 1``) is measured against. Compile time is reported apart
 (paid once per training run). Run:
@@ -25,6 +28,7 @@ import argparse
 import json
 import statistics
 import time
+from typing import Callable
 
 import torch
 
@@ -90,7 +94,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=300)
     ap.add_argument("--horizon", type=int, default=2000)
     ap.add_argument("--naive-horizon", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--unroll", type=int, help="closed-loop steps per compiled call (default train.unroll)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -108,37 +112,50 @@ def main() -> None:
     torch.set_num_threads(1)
     step = make_step(cfg, compile=True, dtype=TRAIN_DTYPE, unroll=unroll)
     t0 = time.perf_counter()
-    rollout(model, Batch(batch.d[:unroll], batch.d_nom[:unroll], batch.sigma[:unroll], batch.eta0), step,
+    # three calls: the first call's inputs are the initial state, later ones a call's outputs, and a
+    # graph compiled for either kind must be paid here, not in the first timed round
+    warm = 3 * unroll
+    rollout(model, Batch(batch.d[:warm], batch.d_nom[:warm], batch.sigma[:warm], batch.eta0), step,
             unroll).loss.backward()
     compile_s = time.perf_counter() - t0
 
-    def record(name: str, times: list[float], horizon: int) -> None:
-        per_step = statistics.median(times) / horizon
-        results[name] = {"us_per_step": per_step * 1e6, "sample_steps_per_s": args.batch / per_step,
+    def record(name: str, seconds_per_step: list[float], horizon: int) -> None:
+        med = statistics.median(seconds_per_step)
+        results[name] = {"us_per_step": med * 1e6, "sample_steps_per_s": args.batch / med,
                          "horizon": horizon, "batch": args.batch}
 
-    record("fast_threads1", _timed(lambda: rollout(model, batch, step, unroll).loss.backward(), args.repeats),
-           args.horizon)
-    for threads in (1, 2):
-        torch.set_num_threads(threads)
-        record(f"naive_threads{threads}", _timed(lambda: naive_rollout(model, short, cfg).backward(), args.repeats),
-               args.naive_horizon)
+    # interleaved rounds: the load of a shared machine drifts within seconds, so each round times every
+    # variant back to back and the speedup is the median of the per-round ratios
+    runs: dict[str, tuple[Callable[[], None], int, int]] = {
+        "fast_threads1": (lambda: rollout(model, batch, step, unroll).loss.backward(), 1, args.horizon),
+        "naive_threads1": (lambda: naive_rollout(model, short, cfg).backward(), 1, args.naive_horizon),
+        "naive_threads2": (lambda: naive_rollout(model, short, cfg).backward(), 2, args.naive_horizon)}
+    per_step: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(args.repeats):
+        for name, (fn, threads, horizon) in runs.items():
+            torch.set_num_threads(threads)
+            per_step[name] += [t / horizon for t in _timed(fn, 1)]
     torch.set_num_threads(cfg.train.threads)
-    speedup = results["naive_threads1"]["us_per_step"] / results["fast_threads1"]["us_per_step"]
+    for name, (_, _, horizon) in runs.items():
+        record(name, per_step[name], horizon)
+    ratios = [n / f for n, f in zip(per_step["naive_threads1"], per_step["fast_threads1"])]
+    speedup = statistics.median(ratios)
     summary = {"results": results, "compile_s": compile_s, "dtype": str(TRAIN_DTYPE), "unroll": unroll,
-               "speedup_fast_vs_naive": speedup,
-               "naive_threads_2_over_1": results["naive_threads2"]["us_per_step"]
-               / results["naive_threads1"]["us_per_step"],
+               "speedup_fast_vs_naive": speedup, "speedup_min": min(ratios), "speedup_max": max(ratios),
+               "rounds_us_per_step": {name: [t * 1e6 for t in v] for name, v in per_step.items()},
+               "naive_threads_2_over_1": statistics.median(
+                   [b / a for a, b in zip(per_step["naive_threads1"], per_step["naive_threads2"])]),
                "chosen_threads": cfg.train.threads}
     if args.json:
         print(json.dumps(summary, indent=2))
         return
     print(f"batch {args.batch}, default REN ({cfg.rpb.n_states} states, {cfg.rpb.n_neurons} neurons), {TRAIN_DTYPE}, "
-          f"forward + backward, median of {args.repeats}; unroll {unroll}, compile {compile_s:.1f} s (once per run)")
+          f"forward + backward, median of {args.repeats} interleaved rounds; unroll {unroll}, compile {compile_s:.1f} s (once per run)")
     for name, r in results.items():
         print(f"  {name:15s} horizon {r['horizon']:5d}: {r['us_per_step']:9.1f} us/step  "
               f"{r['sample_steps_per_s']:12.0f} sample-steps/s")
-    print(f"  fast vs naive (1 thread): {speedup:.1f}x; naive with 2 threads takes "
+    print(f"  fast vs naive (1 thread): {speedup:.1f}x (median of per-round ratios; {summary['speedup_min']:.1f}x "
+          f"to {summary['speedup_max']:.1f}x); naive with 2 threads takes "
           f"{summary['naive_threads_2_over_1']:.2f}x the time of 1 thread -> train.threads = {cfg.train.threads}")
 
 
