@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import partial
+from typing import Callable
 
 import torch
 from torch import Tensor, nn
@@ -127,6 +128,17 @@ def _free(std: float, generator: torch.Generator, dtype: torch.dtype, *shape: in
     return nn.Parameter(std * torch.randn(*shape, generator=generator, dtype=dtype))
 
 
+def _init_shared(ren: nn.Module, n_in: int, n_out: int, n: int, q: int, eps: float,
+                 free: Callable[..., nn.Parameter]) -> None:
+    """The dimensions and the free parameters both RENs draw first, in this order: X, Y, B2, C2, D21."""
+    ren.n_in, ren.n_out, ren.n_states, ren.n_neurons, ren.eps = n_in, n_out, n, q, eps
+    ren.X = free(2 * n + q, 2 * n + q)
+    ren.Y = free(n, n)
+    ren.B2 = free(n, n_in)
+    ren.C2 = free(n_out, n)
+    ren.D21 = free(n_out, q)
+
+
 class ContractingREN(nn.Module):
     """Contracting REN with the direct parametrisation of Revay et al. (2023), Section V.
 
@@ -151,13 +163,8 @@ class ContractingREN(nn.Module):
                  slow: tuple[float, float, float] | None = None) -> None:
         super().__init__()
         n, q = n_states, n_neurons
-        self.n_in, self.n_out, self.n_states, self.n_neurons, self.eps = n_in, n_out, n, q, eps
         free = partial(_free, init_std, generator, dtype)
-        self.X = free(2 * n + q, 2 * n + q)
-        self.Y = free(n, n)
-        self.B2 = free(n, n_in)
-        self.C2 = free(n_out, n)
-        self.D21 = free(n_out, q)
+        _init_shared(self, n_in, n_out, n, q, eps, free)
         self.D22 = free(n_out, n_in)
         self.D12 = free(q, n_in)
         if slow is not None:
@@ -218,14 +225,9 @@ class L2GainREN(nn.Module):
         if not gamma > 0:
             raise ValueError(f"gamma = {gamma!r} must be > 0")
         n, q, d = n_states, n_neurons, min(n_in, n_out)
-        self.n_in, self.n_out, self.n_states, self.n_neurons, self.eps = n_in, n_out, n, q, eps
         self.gamma = float(gamma)
         free = partial(_free, init_std, generator, dtype)
-        self.X = free(2 * n + q, 2 * n + q)
-        self.Y = free(n, n)
-        self.B2 = free(n, n_in)
-        self.C2 = free(n_out, n)
-        self.D21 = free(n_out, q)
+        _init_shared(self, n_in, n_out, n, q, eps, free)
         self.D12 = free(q, n_in)
         self.X3 = free(d, d)
         self.Y3 = free(d, d)

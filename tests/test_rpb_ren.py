@@ -48,11 +48,11 @@ def rollout_ren(ren, x0, u):
     return x, torch.stack(ys)
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_trajectories_from_different_states_converge(seed):
-    ren = make_ren(seed)
+@pytest.mark.parametrize("kind,seed", [("contracting", s) for s in range(3)] + [("l2 gain 0.5", s) for s in range(2)])
+def test_trajectories_from_different_states_converge(kind, seed):
+    ren = make_ren(seed) if kind == "contracting" else make_gain_ren(seed, 0.5)
     g = torch.Generator().manual_seed(100 + seed)
-    u = torch.randn(400, 3, 1, generator=g, dtype=torch.float64)
+    u = torch.randn(400, ren.n_in, 1, generator=g, dtype=torch.float64)
     x0 = 3.0 * torch.randn(6, 2, generator=g, dtype=torch.float64)
     with torch.no_grad():
         xs, ys = rollout_ren(ren, x0, u.expand(-1, -1, 2).contiguous())
@@ -200,19 +200,6 @@ def test_gain_bound_against_gradient_ascent_on_the_input(gamma):
         (-ratio.sum()).backward()
         opt.step()
     assert ratio.max() > 0.8
-
-
-@pytest.mark.parametrize("seed", range(2))
-def test_gain_ren_is_contracting(seed):
-    ren = make_gain_ren(seed, 0.5)
-    g = torch.Generator().manual_seed(100 + seed)
-    u = torch.randn(400, 15, 1, generator=g, dtype=torch.float64)
-    x0 = 3.0 * torch.randn(6, 2, generator=g, dtype=torch.float64)
-    with torch.no_grad():
-        xs, ys = rollout_ren(ren, x0, u.expand(-1, -1, 2).contiguous())
-    gap0 = (x0[:, 0] - x0[:, 1]).norm()
-    assert (xs[:, 0] - xs[:, 1]).norm() < 1e-6 * gap0
-    assert (ys[-1, :, 0] - ys[-1, :, 1]).abs().max() < 1e-6
 
 
 def test_gain_ren_rejects_a_nonpositive_gamma():
