@@ -45,7 +45,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["RenMatrices", "h_blocks", "explicit_matrices", "ContractingREN", "L2GainREN", "slow_poles", "slow_X",
-           "Equilibrium", "ren_pre", "ren_post", "ren_step"]
+           "RenCell", "ren_step"]
 
 
 @dataclass(frozen=True)
@@ -295,49 +295,55 @@ def _backward_kernel(w: Tensor, g_w: Tensor, D11: Tensor) -> Tensor:
     return torch.stack(g_v, dim=0)
 
 
-class Equilibrium:
-    """The explicit equilibrium layer ``w = tanh(b + D11 w)``, D11 strictly lower triangular.
+class RenCell:
+    """One explicit REN step, ``[y; x_next] = post [x; w; u]`` with ``w = tanh(pre [x; u] + D11 w)``,
+    as a single autograd node.
 
-    Exact: neuron by neuron, no fixed-point iteration. The backward pass is the
+    The equilibrium layer is exact: neuron by neuron, no fixed-point
+    iteration (D11 strictly lower triangular); its backward is the
     implicit-function rule, solved by the reverse recursion (also exact).
-    Tensors are neuron-major, ``(q, batch)``. Inside a ``torch.compile``-d
-    step both recursions become fused kernels; eagerly they are the same
-    operations, one small op per coefficient.
+    Tensors are feature-major, ``(features, batch)``. The node saves only
+    ``[x; w; u]``: the backward reads ``w`` and rebuilds ``[x; u]`` from it,
+    where autograd through the separate products would save ``[x; u]``,
+    ``w`` and ``[x; w; u]`` (the saved activations of a long rollout outgrow
+    the caches). Inside a ``torch.compile``-d step both recursions become
+    fused kernels; eagerly they are the same operations, one small op per
+    coefficient.
     """
 
     def __init__(self) -> None:
         class _Fn(torch.autograd.Function):
             @staticmethod
-            def forward(ctx, b: Tensor, D11: Tensor) -> Tensor:  # type: ignore[override]
-                w = _forward_kernel(b, D11)
-                ctx.save_for_backward(w, D11)
-                return w
+            def forward(ctx, x: Tensor, u: Tensor, pre: Tensor, D11: Tensor,  # type: ignore[override]
+                        post: Tensor) -> Tensor:
+                w = _forward_kernel(pre @ torch.cat([x, u], dim=0), D11)
+                xwu = torch.cat([x, w, u], dim=0)
+                ctx.save_for_backward(xwu, pre, D11, post)
+                ctx.n = x.shape[0]
+                return post @ xwu
 
             @staticmethod
-            def backward(ctx, g_w: Tensor) -> tuple[Tensor, Tensor]:  # type: ignore[override]
-                w, D11 = ctx.saved_tensors
-                g_v = _backward_kernel(w, g_w, D11)
-                return g_v, torch.tril(g_v @ w.T, -1)
+            def backward(ctx, g_out: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
+                xwu, pre, D11, post = ctx.saved_tensors
+                n, q = ctx.n, D11.shape[0]
+                x, w, u = xwu[:n], xwu[n:n + q], xwu[n + q:]
+                # the products' gradients as autograd forms them, so the rounding is the same
+                g_xwu = post.T @ g_out
+                g_v = _backward_kernel(w, g_xwu[n:n + q], D11)
+                xu = torch.cat([x, u], dim=0)
+                g_xu = pre.T @ g_v
+                return (g_xwu[:n] + g_xu[:n], g_xwu[n + q:] + g_xu[n:], g_v @ xu.T,
+                        torch.tril(g_v @ w.T, -1), g_out @ xwu.T)
 
         self._fn = _Fn
 
-    def __call__(self, b: Tensor, D11: Tensor) -> Tensor:
-        """``b`` (q, batch), ``D11`` (q, q) -> ``w`` (q, batch)."""
-        return self._fn.apply(b, D11)
+    def __call__(self, m: RenMatrices, x: Tensor, u: Tensor) -> Tensor:
+        """``x`` (n, batch), ``u`` (m, batch) -> ``[y; x_next]`` (p+n, batch)."""
+        return self._fn.apply(x, u, m.pre, m.D11, m.post)
 
 
-def ren_pre(m: RenMatrices, x: Tensor, u: Tensor) -> Tensor:
-    """(q, batch) pre-activations ``Lambda^-1 (C1 x + D12 u)``; ``x`` (n, batch), ``u`` (m, batch)."""
-    return m.pre @ torch.cat([x, u], dim=0)
-
-
-def ren_post(m: RenMatrices, x: Tensor, w: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
-    """``(x_next (n, batch), y (p, batch))`` from the state, the neurons and the input at t."""
-    out = m.post @ torch.cat([x, w, u], dim=0)
+def ren_step(m: RenMatrices, x: Tensor, u: Tensor, cell: RenCell) -> tuple[Tensor, Tensor]:
+    """One REN step, feature-major: ``(x (n, batch), u (m, batch)) -> (x_next (n, batch), y (p, batch))``."""
+    out = cell(m, x, u)
     p = m.post.shape[0] - x.shape[0]
     return out[p:], out[:p]
-
-
-def ren_step(m: RenMatrices, x: Tensor, u: Tensor, equilibrium: Equilibrium) -> tuple[Tensor, Tensor]:
-    """One REN step, feature-major: ``(x (n, batch), u (m, batch)) -> (x_next (n, batch), y (p, batch))``."""
-    return ren_post(m, x, equilibrium(ren_pre(m, x, u), m.D11), u)

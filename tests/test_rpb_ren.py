@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from rpb.mlp import BoundedMLP
-from rpb.ren import ContractingREN, Equilibrium, L2GainREN, ren_step, slow_poles
+from rpb.ren import ContractingREN, L2GainREN, RenCell, RenMatrices, ren_step, slow_poles
 
 
 def make_ren(seed, n=6, q=5, n_in=3, n_out=2, std=0.5):
@@ -40,10 +40,10 @@ def test_lmi_holds_for_random_parameters(seed, dims):
 
 def rollout_ren(ren, x0, u):
     m = ren.matrices()
-    eq = Equilibrium()
+    cell = RenCell()
     x, ys = x0, []
     for t in range(u.shape[0]):
-        x, y = ren_step(m, x, u[t], eq)
+        x, y = ren_step(m, x, u[t], cell)
         ys.append(y)
     return x, torch.stack(ys)
 
@@ -77,14 +77,23 @@ def test_zero_state_zero_input_gives_exact_zero():
     assert torch.all(ys == 0) and torch.all(x == 0)
 
 
-def test_equilibrium_exact_and_gradient():
+def test_ren_cell_exact_and_gradient():
+    ren = make_ren(0, n=4, q=7)
+    m = ren.matrices()
     g = torch.Generator().manual_seed(0)
-    b = torch.randn(7, 4, generator=g, dtype=torch.float64, requires_grad=True)
-    D = torch.randn(7, 7, generator=g, dtype=torch.float64, requires_grad=True)
-    eq = Equilibrium()
-    w = eq(b, torch.tril(D, -1))
-    assert (w - torch.tanh(b + torch.tril(D, -1) @ w)).abs().max() < 1e-15
-    assert torch.autograd.gradcheck(lambda b, D: eq(b, torch.tril(D, -1)), (b, D))
+    x = torch.randn(4, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    u = torch.randn(3, 5, generator=g, dtype=torch.float64, requires_grad=True)
+    cell = RenCell()
+    with torch.no_grad():
+        # the equilibrium by fixed-point iteration: D11 is strictly lower, so q iterations are exact
+        b = m.pre @ torch.cat([x, u])
+        w = torch.zeros(7, 5, dtype=torch.float64)
+        for _ in range(7):
+            w = torch.tanh(b + m.D11 @ w)
+        assert (cell(m, x, u) - m.post @ torch.cat([x, w, u])).abs().max() < 1e-14
+    pre, D, post = (t.detach().clone().requires_grad_() for t in m.as_tuple())
+    assert torch.autograd.gradcheck(lambda x, u, pre, D, post: cell(RenMatrices(pre, torch.tril(D, -1), post), x, u),
+                                    (x, u, pre, D, post))
 
 
 def test_mlp_output_bounded_by_construction():
