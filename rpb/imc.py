@@ -202,9 +202,13 @@ def _compiled(step: StepFn) -> StepFn:
     Recomputed, the backward reads ``D11`` itself. The setting is read when a
     graph is (re)compiled, i.e. inside a call. The generated code skips its
     size and stride asserts on ~140 tensors per call (dynamo's guards already
-    check the inputs; the backward's come from the forward graph).
+    check the inputs; the backward's come from the forward graph). Its
+    wrapper, which allocates the buffers, makes the hundreds of views of
+    them and calls the kernels, is C++ rather than Python: ~15% less time
+    per step, for about 80 s more compile time (once per training run).
     """
-    compiled = torch.compile(step, dynamic=False, fullgraph=True, options={"size_asserts": False})
+    options = {"size_asserts": False, "cpp_wrapper": True}
+    compiled = torch.compile(step, dynamic=False, fullgraph=True, options=options)
     recompute_views = torch._functorch.config.patch(recompute_views=True)
 
     def call(*args: object) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
