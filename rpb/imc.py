@@ -147,7 +147,7 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
 
     ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers) ->
-    (eta_next, hat_next, x_next, u (unroll, 2, B), loss_terms (3,) summed over the batch and the steps)``
+    (eta_next, hat_next, x_next, u (unroll, 2, B; detached), loss_terms (3,) summed over the batch and the steps)``
     with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those steps.
 
     With ``compile`` the whole step, the equilibrium layer's forward and
@@ -187,7 +187,9 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
             eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers)
             us.append(u)
             total = total + terms
-        return eta, hat, x, torch.stack(us), total
+        # u is returned to be looked at, not differentiated: detached, the backward gets no zero gradient
+        # for it to materialise and add
+        return eta, hat, x, torch.stack(us).detach(), total
 
     return _compiled(step) if compile else step
 
