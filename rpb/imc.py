@@ -42,7 +42,7 @@ from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
 
 from .mlp import BoundedMLP, mlp_forward
-from .ren import ContractingREN, Equilibrium, L2GainREN, RenMatrices, ren_step
+from .ren import ContractingREN, L2GainREN, RenCell, RenMatrices, ren_step
 
 __all__ = ["N_REN_IN", "N_MLP_IN", "state_base", "window", "RpbModel", "Batch", "make_batch", "make_step",
            "Rollout", "rollout"]
@@ -147,7 +147,7 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
 
     ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers) ->
-    (eta_next, hat_next, x_next, u (unroll, 2, B), loss_terms (3,) summed over the batch and the steps)``
+    (eta_next, hat_next, x_next, u (unroll, 2, B; detached), loss_terms (3,) summed over the batch and the steps)``
     with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those steps.
 
     With ``compile`` the whole step, the equilibrium layer's forward and
@@ -163,13 +163,13 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     s_scale = torch.tensor([1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g], **col)[:, None]
     m_scale = torch.tensor([1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max],
                            **col)[:, None]
-    equilibrium = Equilibrium()
+    cell = RenCell()
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
         meas = torch.cat([eta[1:4], d_t[1:3]], dim=0)  # v_dc, i_a, i_b, v_a, v_b
         ren_in = torch.cat([(eta - hat) / base, sig_t * meas * s_scale], dim=0)
-        x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, equilibrium)
+        x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, cell)
         mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         u = y * mlp_forward(list(mlp_layers), mlp_in)
         # plant and internal model in one batched call: same state and u, real vs nominal grid;
@@ -187,7 +187,9 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
             eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers)
             us.append(u)
             total = total + terms
-        return eta, hat, x, torch.stack(us), total
+        # u is returned to be looked at, not differentiated: detached, the backward gets no zero gradient
+        # for it to materialise and add
+        return eta, hat, x, torch.stack(us).detach(), total
 
     return _compiled(step) if compile else step
 
@@ -202,9 +204,13 @@ def _compiled(step: StepFn) -> StepFn:
     Recomputed, the backward reads ``D11`` itself. The setting is read when a
     graph is (re)compiled, i.e. inside a call. The generated code skips its
     size and stride asserts on ~140 tensors per call (dynamo's guards already
-    check the inputs; the backward's come from the forward graph).
+    check the inputs; the backward's come from the forward graph). Its
+    wrapper, which allocates the buffers, makes the hundreds of views of
+    them and calls the kernels, is C++ rather than Python: ~15% less time
+    per step, for about 80 s more compile time (once per training run).
     """
-    compiled = torch.compile(step, dynamic=False, fullgraph=True, options={"size_asserts": False})
+    options = {"size_asserts": False, "cpp_wrapper": True}
+    compiled = torch.compile(step, dynamic=False, fullgraph=True, options=options)
     recompute_views = torch._functorch.config.patch(recompute_views=True)
 
     def call(*args: object) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
