@@ -7,7 +7,7 @@ disturbance ``d = [tau_l, v_g_alpha, v_g_beta]``; rPB offset ``u = [u_a, u_b]``.
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Any
+from typing import Any, Sequence
 
 import casadi as ca
 import numpy as np
@@ -18,7 +18,7 @@ from .pi_cascade import norm2, pi_cascade
 from .plant import plant_step
 
 __all__ = ["STATES", "SIGNALS", "step", "closed_loop_function", "signals_function",
-           "simulate", "torch_step", "torch_signals"]
+           "simulate", "torch_step", "torch_rows", "torch_signals"]
 
 STATES = ("w", "v_dc", "i_a", "i_b", "xi_w", "i_dc", "xi_d", "xi_q", "e_f", "i_f")
 SIGNALS = ("tau_m", "m_a", "m_b", "mb_a", "mb_b", "m_norm_raw", "i_ref_a", "i_ref_b", "p_ref",
@@ -100,12 +100,26 @@ def simulate(cfg: Config, eta0: np.ndarray, d: np.ndarray, u: np.ndarray | None 
     return out
 
 
-def _torch_eval(eta: Any, u: Any, d: Any, cfg: Config) -> tuple[list[Any], list[Any]]:
+def _torch_ops() -> Ops:
     from .backends import TORCH
 
     if TORCH is None:
         raise ImportError("torch is not installed")
-    return step(list(eta.unbind(-1)), list(u.unbind(-1)), list(d.unbind(-1)), cfg, TORCH)
+    return TORCH
+
+
+def _torch_eval(eta: Any, u: Any, d: Any, cfg: Config) -> tuple[list[Any], list[Any]]:
+    return step(list(eta.unbind(-1)), list(u.unbind(-1)), list(d.unbind(-1)), cfg, _torch_ops())
+
+
+def torch_rows(eta: Sequence[Any], u: Sequence[Any], d: Sequence[Any], cfg: Config) -> list[Any]:
+    """Feature-major batched torch closed loop: the rows of ``eta`` (10), ``u`` (2) and ``d`` (3), each a
+    ``(batch,)`` tensor -> the 10 rows of ``eta_next``.
+
+    Same equations as :func:`torch_step`; for callers that keep the state as rows, so that nothing is
+    stacked, transposed or copied around the step.
+    """
+    return step(list(eta), list(u), list(d), cfg, _torch_ops())[0]
 
 
 def torch_step(eta: Any, u: Any, d: Any, cfg: Config) -> Any:

@@ -35,7 +35,7 @@ import torch._functorch.config
 from torch import Tensor, nn
 
 from ocp.backends import TORCH
-from ocp.closed_loop import torch_step
+from ocp.closed_loop import torch_rows
 from ocp.loss import stage_terms
 from ocp.params import Config
 from ocp.pi_cascade import norm2
@@ -172,11 +172,11 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, cell)
         mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         u = y * mlp_forward(list(mlp_layers), mlp_in)
-        # plant and internal model in one batched call: same state and u, real vs nominal grid;
-        # made contiguous again so that the next step reads feature rows, not strided columns
-        both = torch_step(torch.cat([eta, eta], 1).T, torch.cat([u, u], 1).T, torch.cat([d_t, dn_t], 1).T,
-                          cfg).T.contiguous()
-        eta_next, hat_next = both.chunk(2, dim=1)
+        # plant and internal model in one batched call on rows of 2B: same state and u, real vs nominal
+        # grid; feature-major throughout, so the rows stay contiguous and nothing is transposed
+        rows = torch_rows(torch.cat([eta, eta], 1).unbind(0), torch.cat([u, u], 1).unbind(0),
+                          torch.cat([d_t, dn_t], 1).unbind(0), cfg)
+        eta_next, hat_next = torch.stack(rows).chunk(2, dim=1)
         terms = stage_terms(eta_next[1], norm2(TORCH, eta_next[2], eta_next[3]), cfg, TORCH)
         return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
 
