@@ -42,7 +42,7 @@ from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
 
 from .mlp import BoundedMLP, mlp_forward
-from .ren import ContractingREN, L2GainREN, RenCell, RenMatrices, ren_step
+from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
 __all__ = ["N_REN_IN", "N_MLP_IN", "state_base", "window", "RpbModel", "Batch", "make_batch", "make_step",
            "Rollout", "rollout"]
@@ -163,13 +163,12 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     s_scale = torch.tensor([1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g], **col)[:, None]
     m_scale = torch.tensor([1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max],
                            **col)[:, None]
-    cell = RenCell()
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
         meas = torch.cat([eta[1:4], d_t[1:3]], dim=0)  # v_dc, i_a, i_b, v_a, v_b
         ren_in = torch.cat([(eta - hat) / base, sig_t * meas * s_scale], dim=0)
-        x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in, cell)
+        x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in)
         mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         u = y * mlp_forward(list(mlp_layers), mlp_in)
         # plant and internal model in one batched call on rows of 2B: same state and u, real vs nominal
@@ -207,7 +206,8 @@ def _compiled(step: StepFn) -> StepFn:
     check the inputs; the backward's come from the forward graph). Its
     wrapper, which allocates the buffers, makes the hundreds of views of
     them and calls the kernels, is C++ rather than Python: ~15% less time
-    per step, for about 80 s more compile time (once per training run).
+    per step, for a longer compile (the first epoch of a training run: ~3.5 min
+    with a cold inductor cache instead of ~1 min).
     """
     options = {"size_asserts": False, "cpp_wrapper": True}
     compiled = torch.compile(step, dynamic=False, fullgraph=True, options=options)

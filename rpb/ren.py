@@ -45,7 +45,7 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["RenMatrices", "h_blocks", "explicit_matrices", "ContractingREN", "L2GainREN", "slow_poles", "slow_X",
-           "RenCell", "ren_step"]
+           "ren_cell", "ren_step"]
 
 
 @dataclass(frozen=True)
@@ -295,7 +295,7 @@ def _backward_kernel(w: Tensor, g_w: Tensor, D11: Tensor) -> Tensor:
     return torch.stack(g_v, dim=0)
 
 
-class RenCell:
+class _RenStep(torch.autograd.Function):
     """One explicit REN step, ``[y; x_next] = post [x; w; u]`` with ``w = tanh(pre [x; u] + D11 w)``,
     as a single autograd node.
 
@@ -311,39 +311,36 @@ class RenCell:
     coefficient.
     """
 
-    def __init__(self) -> None:
-        class _Fn(torch.autograd.Function):
-            @staticmethod
-            def forward(ctx, x: Tensor, u: Tensor, pre: Tensor, D11: Tensor,  # type: ignore[override]
-                        post: Tensor) -> Tensor:
-                w = _forward_kernel(pre @ torch.cat([x, u], dim=0), D11)
-                xwu = torch.cat([x, w, u], dim=0)
-                ctx.save_for_backward(xwu, pre, D11, post)
-                ctx.n = x.shape[0]
-                return post @ xwu
+    @staticmethod
+    def forward(ctx, x: Tensor, u: Tensor, pre: Tensor, D11: Tensor,  # type: ignore[override]
+                post: Tensor) -> Tensor:
+        w = _forward_kernel(pre @ torch.cat([x, u], dim=0), D11)
+        xwu = torch.cat([x, w, u], dim=0)
+        ctx.save_for_backward(xwu, pre, D11, post)
+        ctx.n = x.shape[0]
+        return post @ xwu
 
-            @staticmethod
-            def backward(ctx, g_out: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
-                xwu, pre, D11, post = ctx.saved_tensors
-                n, q = ctx.n, D11.shape[0]
-                x, w, u = xwu[:n], xwu[n:n + q], xwu[n + q:]
-                # the products' gradients as autograd forms them, so the rounding is the same
-                g_xwu = post.T @ g_out
-                g_v = _backward_kernel(w, g_xwu[n:n + q], D11)
-                xu = torch.cat([x, u], dim=0)
-                g_xu = pre.T @ g_v
-                return (g_xwu[:n] + g_xu[:n], g_xwu[n + q:] + g_xu[n:], g_v @ xu.T,
-                        torch.tril(g_v @ w.T, -1), g_out @ xwu.T)
-
-        self._fn = _Fn
-
-    def __call__(self, m: RenMatrices, x: Tensor, u: Tensor) -> Tensor:
-        """``x`` (n, batch), ``u`` (m, batch) -> ``[y; x_next]`` (p+n, batch)."""
-        return self._fn.apply(x, u, m.pre, m.D11, m.post)
+    @staticmethod
+    def backward(ctx, g_out: Tensor) -> tuple[Tensor, ...]:  # type: ignore[override]
+        xwu, pre, D11, post = ctx.saved_tensors
+        n, q = ctx.n, D11.shape[0]
+        x, w, u = xwu[:n], xwu[n:n + q], xwu[n + q:]
+        # the products' gradients as autograd forms them, so the rounding is the same
+        g_xwu = post.T @ g_out
+        g_v = _backward_kernel(w, g_xwu[n:n + q], D11)
+        xu = torch.cat([x, u], dim=0)
+        g_xu = pre.T @ g_v
+        return (g_xwu[:n] + g_xu[:n], g_xwu[n + q:] + g_xu[n:], g_v @ xu.T,
+                torch.tril(g_v @ w.T, -1), g_out @ xwu.T)
 
 
-def ren_step(m: RenMatrices, x: Tensor, u: Tensor, cell: RenCell) -> tuple[Tensor, Tensor]:
+def ren_cell(m: RenMatrices, x: Tensor, u: Tensor) -> Tensor:
+    """``[y; x_next]`` (p+n, batch) from ``x`` (n, batch) and ``u`` (m, batch), one autograd node (:class:`_RenStep`)."""
+    return _RenStep.apply(x, u, m.pre, m.D11, m.post)
+
+
+def ren_step(m: RenMatrices, x: Tensor, u: Tensor) -> tuple[Tensor, Tensor]:
     """One REN step, feature-major: ``(x (n, batch), u (m, batch)) -> (x_next (n, batch), y (p, batch))``."""
-    out = cell(m, x, u)
+    out = ren_cell(m, x, u)
     p = m.post.shape[0] - x.shape[0]
     return out[p:], out[:p]

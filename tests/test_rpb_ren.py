@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from rpb.mlp import BoundedMLP
-from rpb.ren import ContractingREN, L2GainREN, RenCell, RenMatrices, ren_step, slow_poles
+from rpb.ren import ContractingREN, L2GainREN, RenMatrices, ren_cell, ren_step, slow_poles
 
 
 def make_ren(seed, n=6, q=5, n_in=3, n_out=2, std=0.5):
@@ -40,10 +40,9 @@ def test_lmi_holds_for_random_parameters(seed, dims):
 
 def rollout_ren(ren, x0, u):
     m = ren.matrices()
-    cell = RenCell()
     x, ys = x0, []
     for t in range(u.shape[0]):
-        x, y = ren_step(m, x, u[t], cell)
+        x, y = ren_step(m, x, u[t])
         ys.append(y)
     return x, torch.stack(ys)
 
@@ -83,16 +82,15 @@ def test_ren_cell_exact_and_gradient():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(4, 5, generator=g, dtype=torch.float64, requires_grad=True)
     u = torch.randn(3, 5, generator=g, dtype=torch.float64, requires_grad=True)
-    cell = RenCell()
     with torch.no_grad():
         # the equilibrium by fixed-point iteration: D11 is strictly lower, so q iterations are exact
         b = m.pre @ torch.cat([x, u])
         w = torch.zeros(7, 5, dtype=torch.float64)
         for _ in range(7):
             w = torch.tanh(b + m.D11 @ w)
-        assert (cell(m, x, u) - m.post @ torch.cat([x, w, u])).abs().max() < 1e-14
+        assert (ren_cell(m, x, u) - m.post @ torch.cat([x, w, u])).abs().max() < 1e-14
     pre, D, post = (t.detach().clone().requires_grad_() for t in m.as_tuple())
-    assert torch.autograd.gradcheck(lambda x, u, pre, D, post: cell(RenMatrices(pre, torch.tril(D, -1), post), x, u),
+    assert torch.autograd.gradcheck(lambda x, u, pre, D, post: ren_cell(RenMatrices(pre, torch.tril(D, -1), post), x, u),
                                     (x, u, pre, D, post))
 
 
