@@ -1,3 +1,5 @@
 """The ``afe`` command-line tool: composes the benchmark (ocp), rPB (rpb) and the suite (compare)."""
 
-__version__ = "0.1.0"
+from importlib.metadata import version
+
+__version__ = version("afe-rpb")

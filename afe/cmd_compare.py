@@ -8,17 +8,14 @@ import platform
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from afe.common import add_common, config_from, print_json
+from compare import controllers as registry
+from compare.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
 from compare.report import REPORT_FILES, jsonable, write_report
-from compare.scenarios import FAMILIES, family, select
-from compare.suite import COSTLY, OCP, TRAJ_SCENARIOS, RunFolder, Task, available_controllers, run_key, run_suite
-from ocp.params import Config
+from compare.scenarios import FAMILIES
+from compare.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
 from ocp.scenarios import test_profile
-
-#: the costly controllers' scenarios on the shipped defaults, chosen to fit the 10-minute budget
-DEFAULT_COSTLY = "test_first,heldout:0-2"
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,86 +24,34 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "metrics.json and figures. Finished runs are kept under OUT/runs/KEY/ and "
                                    "reused; an existing report is replaced only with --force (otherwise the "
                                    "new one goes into the run folder).")
-    p.add_argument("--controllers", help="comma-separated, from base, rpb, mpc, mpc-oracle, ocp "
+    p.add_argument("--controllers", help=f"comma-separated, from {', '.join(registry.REGISTRY)} "
                                          "(default: every one that is available)")
     p.add_argument("--scenarios", default=",".join(FAMILIES),
                    help="scenarios of the cheap controllers: FAMILY or FAMILY:I-J, comma-separated; families: "
                         f"{', '.join(FAMILIES)} (default: all)")
     p.add_argument("--costly-scenarios", default=DEFAULT_COSTLY,
-                   help=f"scenarios of {', '.join(COSTLY)} (default: {DEFAULT_COSTLY})")
+                   help=f"scenarios of {', '.join(c.name for c in registry.REGISTRY.values() if c.costly)} "
+                        f"(default: {DEFAULT_COSTLY})")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="worker processes, 1 runs in this process (default: the number of CPUs)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
-    p.add_argument("--checkpoint", metavar="FILE", type=Path, help="rPB checkpoint (default: the shipped one)")
+    p.add_argument("--checkpoint", metavar="FILE", type=Path,
+                   help="rPB checkpoint (default: the shipped one); short for --option rpb.checkpoint=FILE")
+    p.add_argument("--option", metavar="NAME.KEY=VALUE", action="append", default=[],
+                   help="an option of one controller's runner, e.g. rpb.checkpoint=FILE (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="reports")
     p.set_defaults(func=run)
 
 
-def _controllers(spec: str | None, checkpoint: Path | None) -> tuple[list[str], list[str]]:
-    """Chosen controllers and notes on those left out."""
-    status = available_controllers(checkpoint)
-    if spec is None:
-        return [c for c, s in status.items() if s == "ok"], \
-            [f"`{c}` is not in this run: {s}" for c, s in status.items() if s != "ok"]
-    chosen = [c.strip() for c in spec.split(",") if c.strip()]
-    for c in chosen:
-        if c not in status:
-            raise ValueError(f"unknown controller {c!r}; valid: {', '.join(status)}")
-        if status[c] != "ok":
-            raise ValueError(f"controller {c!r} is {status[c]}")
-    return chosen, []
-
-
-def _tasks(cfg: Config, controllers: list[str], specs: str, costly: str) -> list[Task]:
-    cheap_sc = select(cfg, specs.split(","))
-    costly_sc = select(cfg, costly.split(","))
-    tasks = []
-    for c in controllers:
-        for sc in costly_sc if c in COSTLY else cheap_sc:
-            if c == OCP and sc.plant:
-                continue  # the bound is computed on the model, mismatch has no bound
-            tasks.append(Task(c, sc))
-    return tasks
-
-
-def _scenario_rows(cfg: Config, tasks: list[Task]) -> list[list[Any]]:
-    rows = []
-    for fam in FAMILIES:
-        names = list(dict.fromkeys(t.scenario.name for t in tasks if t.scenario.family == fam))
-        if names:
-            rows.append([fam, f"{len(names)} of {len(family(cfg, fam))}",
-                         next(t.scenario for t in tasks if t.scenario.name == names[0]).describe()])
-    return rows
-
-
-def _notes(controllers: list[str], args: argparse.Namespace) -> list[str]:
-    """What a reader needs to know about this run's choices."""
-    costly = [c for c in controllers if c in COSTLY]
-    return [f"Controllers: {', '.join(controllers)}. "
-            f"{', '.join(costly) if costly else 'The costly controllers (' + ', '.join(COSTLY) + ')'} run on "
-            f"`{args.costly_scenarios}` only: a run of theirs costs minutes, and this default keeps the whole "
-            f"suite within 10 minutes on 2 cores. The others run on `{args.scenarios}`.",
-            "Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
-            "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
-            "is not computed for them.",
-            "Residuals compare each run with the base controller's run on the same scenario; "
-            "`residual_v_dc` is the largest difference over the last grid period of the horizon. The base "
-            "controller needs about a second to bring v_dc back after a deep fault, so on the 2000-step "
-            "scenarios the residual mostly measures how much faster a controller recovers; the test profile, "
-            "with 1.45 s between its faults, is where convergence to the same trajectory is checked (claims)."]
-
-
 def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     cfg = config_from(args)
-    controllers, missing = _controllers(args.controllers, args.checkpoint)
-    if "base" not in controllers:
-        raise ValueError("the base controller is needed (residuals, claims); add it to --controllers")
-    tasks = _tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
+    options = parse_options([*args.option, *([f"rpb.checkpoint={args.checkpoint}"] if args.checkpoint else [])])
+    controllers, missing = choose(args.controllers, options)
+    tasks = build_tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
     out = Path(args.out)
-    options = {"rpb": {"checkpoint": str(args.checkpoint)}} if args.checkpoint else {}
-    folder = RunFolder(out, run_key(cfg, [args.checkpoint] if args.checkpoint else []))
+    folder = RunFolder(out, run_key(cfg, options))
     target = out
     if not args.force and any((out / f).exists() for f in REPORT_FILES):
         target = folder.path
@@ -123,12 +68,13 @@ def run(args: argparse.Namespace) -> int:
                 trajs.setdefault(t.scenario.name, {})[t.controller] = tr
     command = (f"afe compare --controllers {','.join(controllers)} --scenarios {args.scenarios} "
                f"--costly-scenarios {args.costly_scenarios}"
-               + (f" --checkpoint {args.checkpoint}" if args.checkpoint else ""))
+               + "".join(f" --option {n}.{k}={v}" for n, o in options.items() for k, v in o.items()))
     meta = {"command": command, "run_time_s": time.perf_counter() - t0,
             "machine": f"{platform.machine()}, {os.cpu_count()} CPUs, {args.workers} workers"
             + (f", Dask {args.scheduler}" if args.scheduler else ""),
             "run_key": folder.key, "computed": len(tasks) - resumed, "resumed": resumed,
-            "notes": _notes(controllers, args) + missing, "scenarios": _scenario_rows(cfg, tasks)}
+            "notes": notes(controllers, args.scenarios, args.costly_scenarios) + missing,
+            "scenarios": scenario_rows(cfg, tasks)}
     target.mkdir(parents=True, exist_ok=True)
     paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
     if args.json:

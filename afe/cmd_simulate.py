@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from afe.common import add_common, config_from, print_json, refuse_overwrite, save_npz
-from afe.controllers import CONTROLLERS, get_runner
+from compare import controllers as registry
 from ocp.figures import plot_trajectories
 from ocp.metrics import trajectory_metrics
 from ocp.scenarios import parse_profile
@@ -18,7 +18,7 @@ from ocp.steady_state import operating_point
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate a controller on a profile",
                        description="Simulate a controller on a grid profile from the full-load steady state.")
-    p.add_argument("--controller", default="base", choices=list(CONTROLLERS))
+    p.add_argument("--controller", default="base", choices=registry.closed_loop())
     p.add_argument("--profile", default="test",
                    help="test | balanced | train:N | heldout:N | phase_c|two_phase|symmetric:START:END:DEPTH "
                         "| load:START:END:FRACTION (default: test)")
@@ -36,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     paths = [out / f"{stem}.npz", out / f"{stem}.png"]
     refuse_overwrite(paths, args.force)
     options = {"checkpoint": args.checkpoint} if args.checkpoint else {}
-    traj = get_runner(args.controller)(cfg, profile, operating_point(cfg), **options)
+    traj = registry.runner(args.controller)(cfg, profile, operating_point(cfg), **options)
     metrics = trajectory_metrics(traj, cfg)
     if "step_time" in traj:
         st = traj["step_time"]

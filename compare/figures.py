@@ -19,18 +19,19 @@ from ocp.closed_loop import SIGNALS, STATES  # noqa: E402
 from ocp.atomic import atomic_write  # noqa: E402
 from ocp.params import Config  # noqa: E402
 
+from . import controllers as registry  # noqa: E402
 from .metrics import PEAKS_HZ, amplitude_spectrum, modulation_norm  # noqa: E402
 
 __all__ = ["fig_vdc", "fig_ig", "fig_spectra", "fig_modulation", "fig_full_state", "fig_bound_traces",
            "fig_cost_distribution", "fig_bound_ratio"]
 
 Trajs = dict[str, dict[str, np.ndarray]]
-_STYLE = {"base": dict(color="tab:blue"), "rpb": dict(color="tab:orange"), "mpc": dict(color="tab:green"),
-          "mpc-oracle": dict(color="tab:red"), "ocp": dict(color="k", ls="--")}
 
 
 def _style(name: str) -> dict:
-    return _STYLE.get(name, {})
+    """Line style of a registered controller (its label as the legend); an unknown name gets its name."""
+    c = registry.REGISTRY.get(name)
+    return c.plot_style if c is not None else {"label": name}
 
 
 def _save(fig: plt.Figure, path: Path) -> Path:
@@ -49,7 +50,7 @@ def fig_vdc(trajs: Trajs, cfg: Config, path: Path) -> Path:
     p = cfg.drive
     fig, ax = plt.subplots(figsize=(10, 3.6))
     for name, tr in trajs.items():
-        ax.plot(_time(len(tr["eta"]), cfg), tr["eta"][:, 1], lw=0.9, label=name, **_style(name))
+        ax.plot(_time(len(tr["eta"]), cfg), tr["eta"][:, 1], lw=0.9, **_style(name))
     ax.axhspan(p.v_min, p.v_max, color="g", alpha=0.12, label="band")
     ax.axhline(4800.0, color="r", ls=":", lw=0.8, label="4800 V")
     ax.set(xlabel="t [s]", ylabel="v_dc [V]")
@@ -59,13 +60,14 @@ def fig_vdc(trajs: Trajs, cfg: Config, path: Path) -> Path:
 
 
 def fig_ig(trajs: Trajs, cfg: Config, path: Path) -> Path:
-    """``|i_g|`` with ``i_max`` (paper Fig. 'ig_profile'): rPB on top, the others faint behind it."""
+    """``|i_g|`` with ``i_max`` (paper Fig. 'ig_profile'): the base controller faint, the others on top."""
+    ref = registry.reference().name
     fig, ax = plt.subplots(figsize=(10, 3.6))
-    for name, tr in sorted(trajs.items(), key=lambda kv: kv[0] == "rpb"):
+    for name, tr in sorted(trajs.items(), key=lambda kv: kv[0] != ref):
         eta = tr["eta"]
-        faint = "rpb" in trajs and name != "rpb"
+        faint = name == ref and len(trajs) > 1
         ax.plot(_time(len(eta), cfg), np.hypot(eta[:, 2], eta[:, 3]), lw=0.7, alpha=0.45 if faint else 1.0,
-                label=name, **_style(name))
+                **_style(name))
     ax.axhline(cfg.drive.i_max, color="r", ls="--", lw=0.8, label="i_max")
     ax.set(xlabel="t [s]", ylabel="|i_g| [A]")
     ax.grid(alpha=0.3)
@@ -88,7 +90,7 @@ def fig_spectra(trajs: Trajs, cfg: Config, fault: tuple[int, int], path: Path, f
         for name, tr in trajs.items():
             f, a = amplitude_spectrum(tr["eta"][start + 1:start + 1 + n, k], p.h)
             keep = (f > 0) & (f <= f_top)
-            ax.semilogy(f[keep], a[keep], lw=0.9, label=name, **_style(name))
+            ax.semilogy(f[keep], a[keep], lw=0.9, **_style(name))
         for fp in PEAKS_HZ:
             ax.axvline(fp, color="0.6", ls=":", lw=0.7)
         ax.set(xlabel="f [Hz]", title=f"i_g {lab}")
@@ -109,7 +111,7 @@ def fig_modulation(trajs: Trajs, cfg: Config, fault: tuple[int, int], path: Path
         for name, tr in trajs.items():
             m = modulation_norm(tr)
             b_ = min(b, len(m))
-            ax.plot(np.arange(a, b_) * p.h, m[a:b_], lw=0.9, label=name, **_style(name))
+            ax.plot(np.arange(a, b_) * p.h, m[a:b_], lw=0.9, **_style(name))
         ax.axhline(p.m_max, color="r", ls="--", lw=0.8, label="limit")
         ax.axvline((start if title == "fault onset" else end) * p.h, color="0.5", ls=":", lw=0.8)
         ax.set(xlabel="t [s]", title=title)
@@ -134,7 +136,7 @@ def fig_full_state(trajs: Trajs, cfg: Config, path: Path, t_end: float = 1.5) ->
     for ax, (lab, get) in zip(axes.ravel(), panels):
         for name, tr in trajs.items():
             y = get(tr)[:n]
-            ax.plot(_time(len(y), cfg) + p.h, y, lw=0.7, label=name, **_style(name))
+            ax.plot(_time(len(y), cfg) + p.h, y, lw=0.7, **_style(name))
         ax.set_ylabel(lab, fontsize=8)
         ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
@@ -150,8 +152,8 @@ def fig_bound_traces(trajs: Trajs, cfg: Config, path: Path) -> Path:
     for name, tr in trajs.items():
         eta = tr["eta"]
         t = _time(len(eta), cfg)
-        axes[0].plot(t, eta[:, 1], lw=0.9, label=name, **_style(name))
-        axes[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.6, label=name, **_style(name))
+        axes[0].plot(t, eta[:, 1], lw=0.9, **_style(name))
+        axes[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.6, **_style(name))
     axes[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12)
     axes[1].axhline(p.i_max, color="r", ls="--", lw=0.8, label="i_max")
     # fixed ranges, so that one controller's blow-up does not flatten the others
@@ -191,7 +193,8 @@ def fig_bound_ratio(ratios: dict[str, dict[str, float]], path: Path) -> Path:
     width = 0.8 / max(len(ratios), 1)
     for i, (name, r) in enumerate(ratios.items()):
         x = np.arange(len(scen)) + i * width
-        ax.bar(x, [r.get(s, np.nan) for s in scen], width, label=name, color=_style(name).get("color"))
+        style = _style(name)
+        ax.bar(x, [r.get(s, np.nan) for s in scen], width, label=style["label"], color=style.get("color"))
     ax.axhline(1.0, color="k", lw=0.8)
     ax.set_xticks(np.arange(len(scen)) + 0.4 - width / 2, scen, rotation=20, fontsize=8)
     ax.set_yscale("log")

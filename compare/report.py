@@ -19,15 +19,16 @@ from typing import Any, Callable
 import numpy as np
 
 from ocp.atomic import atomic_write
-from ocp.metrics import trajectory_metrics
 from ocp.params import Config
 from ocp.scenarios import Profile
 
+from . import claims as claim_table
+from . import controllers as registry
 from . import figures
-from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
+from .claims import Claim
 from .scenarios import FIRST_FAULT_RECOVERY
 
-__all__ = ["Claim", "paper_claims", "metrics_table", "jsonable", "bound_ratios", "write_report", "REPORT_FILES"]
+__all__ = ["metrics_table", "jsonable", "bound_ratios", "write_report", "REPORT_FILES"]
 
 REPORT_FILES = ("report.md", "metrics.csv", "metrics.json")
 Trajs = dict[str, dict[str, np.ndarray]]
@@ -41,15 +42,6 @@ HEADLINE = (("v_dc_min", "v_dc min [V]", 1.0), ("time_outside_band", "outside ba
             ("cost", "cost", 1.0))
 
 
-@dataclasses.dataclass(frozen=True)
-class Claim:
-    """One claim of paper Section 4, what was measured here, and whether it holds."""
-
-    claim: str
-    measured: str
-    verdict: str
-
-
 def _fmt(x: Any, digits: int = 4) -> str:
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
@@ -61,127 +53,6 @@ def _fmt(x: Any, digits: int = 4) -> str:
     if abs(x) >= 1e5 or abs(x) < 1e-3:
         return f"{x:.{digits - 1}e}"
     return f"{x:.{digits}g}"
-
-
-def _verdict(ok: bool | None) -> str:
-    return "not measured" if ok is None else ("holds" if ok else "does not hold")
-
-
-def paper_claims(trajs: Trajs, cfg: Config, profile: Profile) -> list[Claim]:
-    """The claims of paper Section 4 checked on the test profile.
-
-    Parameters
-    ----------
-    trajs : trajectories on the test profile keyed by controller; ``base`` and ``rpb`` are used
-    profile : the test profile (two faults)
-
-    Returns
-    -------
-    One :class:`Claim` per claim, in the order of the paper; "not measured" where a
-    controller it needs is missing.
-    """
-    p = cfg.drive
-    per = p.steps_per_period
-    base, rpb = trajs.get("base"), trajs.get("rpb")
-    f1, f2 = profile.faults[0], profile.faults[1]
-    T = profile.steps
-    # each fault with its recovery, up to the next event
-    win1, win2 = (f1.start, f2.start), (f2.start, T)
-
-    def on(tr: dict[str, np.ndarray] | None, win: tuple[int, int]) -> dict[str, float] | None:
-        return None if tr is None else trajectory_metrics(slice_trajectory(tr, *win), cfg)
-
-    b1, b2, r1, r2 = on(base, win1), on(base, win2), on(rpb, win1), on(rpb, win2)
-    full_r = trajectory_metrics(rpb, cfg) if rpb is not None else None
-    claims = []
-
-    def add(text: str, measured: Callable[[], str], ok: Callable[[], bool], needs: tuple[Any, ...]) -> None:
-        have = all(x is not None for x in needs)
-        claims.append(Claim(text, measured() if have else "-", _verdict(ok() if have else None)))
-
-    add("with rPB, v_dc never goes below 0.975 v_ref (test profile)",
-        lambda: f"rPB v_dc min {full_r['v_dc_min']:.1f} V (bound {p.v_min:.0f} V)",
-        lambda: full_r["v_dc_min"] >= p.v_min, (full_r,))
-    add("without rPB, v_dc goes below 4800 V in the first fault",
-        lambda: f"base v_dc min {b1['v_dc_min']:.1f} V; {1e3 * b1['time_below_v_low']:.0f} ms below 4800 V",
-        lambda: b1["v_dc_min"] < 4800.0, (b1,))
-    add("without rPB, the band is violated for more than 300 ms in the first fault",
-        lambda: f"base longest violation {1e3 * b1['longest_violation']:.0f} ms, "
-                f"{1e3 * b1['time_outside_band']:.0f} ms in all",
-        lambda: b1["longest_violation"] > 0.3, (b1,))
-    dur2 = (f2.end - f2.start) * p.h
-    add("in the second fault the base controller mostly keeps v_dc within the band",
-        lambda: f"base outside band {1e3 * b2['time_outside_band']:.0f} ms of a {1e3 * dur2:.0f} ms fault; "
-                f"v_dc min {b2['v_dc_min']:.1f} V",
-        lambda: b2["time_outside_band"] < 0.5 * dur2, (b2,))
-    add("in the second fault rPB keeps v_dc closer to its nominal value than the base",
-        lambda: f"v_dc min: rPB {r2['v_dc_min']:.1f} V, base {b2['v_dc_min']:.1f} V",
-        lambda: r2["v_dc_min"] > b2["v_dc_min"], (r2, b2))
-
-    def between() -> dict[str, float]:
-        return residual(slice_trajectory(rpb, 0, f2.start), slice_trajectory(base, 0, f2.start), cfg, f1.end)
-
-    add("between the faults the trajectories with and without rPB converge to the same one",
-        lambda: f"last period before fault 2: max dv_dc {between()['residual_v_dc']:.3g} V, "
-                f"max d i_g {between()['residual_i_g']:.3g} A (peak dv_dc after fault 1 "
-                f"{between()['residual_v_dc_peak']:.3g} V)",
-        lambda: between()["residual_v_dc"] < 1e-3 * p.v_ref and between()["residual_i_g"] < 1e-3 * p.i_max,
-        (rpb, base))
-
-    def i_peaks() -> dict[str, float]:
-        return scenario_metrics(rpb, cfg, None)
-
-    add("with rPB, |i_g| exceeds i_max only in brief, minor peaks (here: none longer than a grid period, "
-        "none above 1.05 i_max)",
-        lambda: f"rPB max abs(i_g) {i_peaks()['i_g_max']:.0f} A ({i_peaks()['i_g_max'] / p.i_max:.3f} i_max), "
-                f"{1e3 * i_peaks()['time_above_i_max']:.1f} ms above in all, longest "
-                f"{1e3 * i_peaks()['longest_above_i_max']:.1f} ms",
-        lambda: i_peaks()["longest_above_i_max"] <= per * p.h and i_peaks()["i_g_max"] <= 1.05 * p.i_max,
-        (rpb,))
-
-    def spectra() -> tuple[dict[str, float], dict[str, float]]:
-        return current_spectrum(base, cfg, f1.start, f1.end), current_spectrum(rpb, cfg, f1.start, f1.end)
-
-    def low_ratios() -> dict[str, float]:
-        sb, sr = spectra()
-        return {f"{ax} {f}": sr[f"i_{ax}_peak_{f}"] / sb[f"i_{ax}_peak_{f}"] for ax in "ab" for f in (150, 250)}
-
-    add("the 150 Hz and 250 Hz harmonics are similar with and without rPB (here: ratio within 0.67..1.5)",
-        lambda: "rPB/base: " + ", ".join(f"{k.replace('a ', 'alpha ').replace('b ', 'beta ')} Hz {v:.2f}"
-                                         for k, v in low_ratios().items()),
-        lambda: all(0.67 <= v <= 1.5 for v in low_ratios().values()), (rpb, base))
-
-    def high() -> str:
-        sb, sr = spectra()
-        return "; ".join(f"beta {f} Hz: rPB {sr[f'i_b_peak_{f}']:.1f} A, base {sb[f'i_b_peak_{f}']:.1f} A"
-                         for f in (550, 650)) + f"; rPB beta 50 Hz {sr['i_b_peak_50']:.0f} A"
-
-    def high_ok() -> bool:
-        sb, sr = spectra()
-        return all(sr[f"i_b_peak_{f}"] > sb[f"i_b_peak_{f}"] and sr[f"i_b_peak_{f}"] < 0.1 * sr["i_b_peak_50"]
-                   for f in (550, 650))
-
-    add("with rPB, peaks appear at 550 Hz and 650 Hz in i_g beta, well below the 50 Hz peak "
-        "(here: above the base's, below 10 % of 50 Hz)", high, high_ok, (rpb, base))
-    add("the speed drops by at most about 0.1 %, the same with and without rPB "
-        "(here: <= 0.15 %, differing by <= 10 %)",
-        lambda: f"base {b1['speed_drop_pct']:.4f} %, rPB {r1['speed_drop_pct']:.4f} %",
-        lambda: max(b1["speed_drop_pct"], r1["speed_drop_pct"]) <= 0.15
-        and abs(b1["speed_drop_pct"] - r1["speed_drop_pct"]) <= 0.1 * b1["speed_drop_pct"], (b1, r1))
-
-    onset = slice(f1.start, f1.start + 2 * per)
-    pre = slice(f1.start - per, f1.start)
-
-    def mg() -> tuple[float, float, float, float]:
-        mb, mr = modulation_norm(base), modulation_norm(rpb)
-        return float(mr[onset].max()), float(mb[onset].max()), float(mb[onset].mean()), float(mb[pre].mean())
-
-    add("at the fault onset |m_g| reaches its limit with rPB, while the base's decreases "
-        "(here: first two grid periods of fault 1; the base's mean there below its mean in the period before)",
-        lambda: f"max abs(m_g): rPB {mg()[0]:.4f}, base {mg()[1]:.4f} (limit {p.m_max:.4f}); base mean "
-                f"{mg()[2]:.4f} vs {mg()[3]:.4f} before",
-        lambda: mg()[0] >= (1 - 1e-6) * p.m_max and mg()[1] < p.m_max and mg()[2] < mg()[3], (rpb, base))
-    return claims
 
 
 def _columns(records: list[dict[str, Any]]) -> list[str]:
@@ -288,10 +159,11 @@ def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
 
 def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
     """``cost(controller) / cost(OCP bound)`` per scenario where the bound exists, by controller."""
-    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller="ocp")}
+    ocp = registry.bound().name
+    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller=ocp)}
     out: dict[str, dict[str, float]] = {}
     for r in records:
-        if r["controller"] != "ocp" and bound.get(r["scenario"], math.nan) > 0:
+        if r["controller"] != ocp and bound.get(r["scenario"], math.nan) > 0:
             cost = r["metrics"].get("cost", math.nan)
             out.setdefault(r["controller"], {})[r["scenario"]] = cost / bound[r["scenario"]]
     return out
@@ -299,8 +171,9 @@ def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 def _ratio_table(records: list[dict[str, Any]], ratios: dict[str, dict[str, float]]) -> str:
     scen = sorted({s for r in ratios.values() for s in r})
-    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller="ocp")}
-    status = {r["scenario"]: r.get("bound", {}).get("status", "-") for r in _by(records, controller="ocp")}
+    bound_runs = _by(records, controller=registry.bound().name)
+    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in bound_runs}
+    status = {r["scenario"]: r.get("bound", {}).get("status", "-") for r in bound_runs}
     rows = [["OCP bound (cost)", *[bound[s] for s in scen]], ["Ipopt status", *[status[s] for s in scen]]]
     rows += [[f"{c} / bound", *[r.get(s, math.nan) for s in scen]] for c, r in ratios.items()]
     return _md_table(["", *scen], rows)
@@ -310,7 +183,8 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
              figdir: Path) -> list[tuple[str, Path]]:
     """Write the figures that this run's data allow; ``(caption, path)`` each."""
     f1 = (test.faults[0].start, test.faults[0].end)
-    pair = {k: v for k, v in trajs.get("test", {}).items() if k in ("base", "rpb")}
+    pair = {k: v for k, v in trajs.get("test", {}).items()
+            if k in (registry.reference().name, claim_table.PAPER_CONTROLLER)}
     figs: list[tuple[str, Path]] = []
     if pair:
         figs += [("v_dc with and without rPB, test profile", figures.fig_vdc(pair, cfg, figdir / "vdc_test.png")),
@@ -418,7 +292,7 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
     """
     out = Path(out)
     figs = _figures(records, trajs, cfg, test, out / "figures")
-    claims = paper_claims(trajs["test"], cfg, test) if trajs.get("test") else []
+    claims = claim_table.check(claim_table.gather(records, trajs.get("test", {}), cfg, test))
     return [*(p for _, p in figs),
             _write_text(out / "metrics.csv", _csv_text(records)),
             _write_text(out / "metrics.json", json.dumps({"meta": meta, "records": jsonable(records),

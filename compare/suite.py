@@ -8,9 +8,10 @@ hashes the configuration and the code the results depend on (``ocp/``,
 itself), so a stopped suite resumes where it stopped and a changed model
 never reuses stale results. Nothing in a run folder is ever overwritten.
 
-The offline OCP bound is not a controller of the registry: its optimal
-offset ``u``, replayed on the exact closed loop, comes from the cache of
-:mod:`ocp.bounds` (computed there when missing, with the same workers or
+The controllers come from the registry (:mod:`compare.controllers`). The
+offline OCP bound (the registry's ``bound`` role) is not a closed loop: its
+optimal offset ``u``, replayed on the exact closed loop, comes from the cache
+of :mod:`ocp.bounds` (computed there when missing, with the same workers or
 scheduler).
 """
 
@@ -30,21 +31,16 @@ from typing import Any, Iterable, Iterator
 import numpy as np
 from tqdm import tqdm
 
-from afe.controllers import CONTROLLERS, get_runner, run_base
 from ocp.atomic import atomic_write
 from ocp.params import Config, config_hash
 from ocp.steady_state import operating_point
 
+from . import controllers as registry
 from .metrics import scenario_metrics
 from .scenarios import Scenario
 
-__all__ = ["OCP", "COSTLY", "TRAJ_SCENARIOS", "Task", "available_controllers", "run_key", "RunFolder",
-           "run_task", "run_suite"]
+__all__ = ["TRAJ_SCENARIOS", "CORE_FILES", "Task", "run_key", "RunFolder", "run_task", "run_suite"]
 
-#: the name of the offline bound in the suite (not a closed-loop controller)
-OCP = "ocp"
-#: controllers that run only on the costly subset of scenarios
-COSTLY = ("mpc", "mpc-oracle", OCP)
 #: scenarios whose trajectories are kept for the figures
 TRAJ_SCENARIOS = ("test", "test_first")
 
@@ -61,46 +57,36 @@ class Task:
         return f"{self.controller}__{self.scenario.name}"
 
 
-def available_controllers(checkpoint: Path | None = None) -> dict[str, str]:
-    """Every controller of the suite that can run now (``"ok"``), with why the others cannot.
-
-    A runner whose module ships a checkpoint (``SHIPPED``) needs that file, or
-    ``checkpoint`` when one is given.
-    """
-    status = {}
-    for name in (*CONTROLLERS, OCP):
-        try:
-            if name == OCP:
-                importlib.import_module("ocp.bounds").bound_profiles
-            else:
-                shipped = getattr(importlib.import_module(get_runner(name).__module__), "SHIPPED", None)
-                needed = checkpoint if checkpoint is not None and shipped is not None else shipped
-                if needed is not None and not Path(needed).exists():
-                    raise FileNotFoundError(f"its checkpoint {needed} is missing")
-            status[name] = "ok"
-        except (ImportError, AttributeError, FileNotFoundError) as exc:
-            status[name] = f"not available ({exc})"
-    return status
+#: the suite's own modules, part of every run key (the controllers' code comes from their ``depends``)
+CORE_FILES = ("compare/controllers.py", "compare/metrics.py", "compare/scenarios.py", "compare/suite.py")
 
 
-def _code_files(root: Path) -> Iterator[Path]:
-    for pkg in ("ocp", "rpb"):
-        for p in sorted((root / pkg).rglob("*")):
-            if p.suffix in (".py", ".safetensors", ".json") and "__pycache__" not in p.parts:
+def _files(path: Path) -> Iterator[Path]:
+    if path.is_dir():
+        for p in sorted(path.rglob("*")):
+            if p.suffix in (".py", ".safetensors", ".json", ".toml") and "__pycache__" not in p.parts:
                 yield p
-    yield root / "afe" / "controllers.py"
-    for name in ("metrics.py", "scenarios.py", "suite.py"):
-        yield root / "compare" / name
+    elif path.is_file():
+        yield path
 
 
-def run_key(cfg: Config, extra: Iterable[Path] = ()) -> str:
-    """Hash (16 hex digits) of the configuration, the code the results depend on and ``extra`` files."""
-    root = Path(__file__).resolve().parent.parent
+def run_key(cfg: Config, options: dict[str, dict[str, Any]] | None = None) -> str:
+    """Hash (16 hex digits) of the configuration, the code the results depend on and the runners' options.
+
+    The code is the suite's :data:`CORE_FILES` and the ``depends`` of every registered controller;
+    an option whose value is a file enters with its contents, any other with its value.
+    """
+    root = registry.ROOT
     h = hashlib.sha256(config_hash(cfg, tuple(cfg.to_dict())).encode())
-    for p in (*_code_files(root), *(Path(e).resolve() for e in extra)):
-        if p.is_file():
-            h.update(str(p.relative_to(root) if p.is_relative_to(root) else p).encode())
-            h.update(p.read_bytes())
+    paths = dict.fromkeys([*CORE_FILES, *(d for c in registry.REGISTRY.values() for d in c.depends)])
+    for p in (f for rel in paths for f in _files(root / rel)):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    for name, opts in sorted((options or {}).items()):
+        for k, v in sorted(opts.items()):
+            h.update(f"{name}.{k}={v}".encode())
+            if isinstance(v, (str, Path)) and Path(v).is_file():
+                h.update(Path(v).read_bytes())
     return h.hexdigest()[:16]
 
 
@@ -163,14 +149,16 @@ def _record(task: Task, metrics: dict[str, float], wall_s: float, **extra: Any) 
 def _base_trajectory(cfg: Config, sc: Scenario) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     plant = sc.plant_cfg(cfg) or cfg
     eta0 = operating_point(plant)
-    return eta0, run_base(cfg, sc.profile, eta0, plant_cfg=plant)
+    return eta0, registry.run_base(cfg, sc.profile, eta0, plant_cfg=plant)
 
 
-def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None
+def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None, runner: str | None = None
              ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """Simulate one closed-loop controller on one scenario; ``(record, trajectory)``.
 
-    ``options`` go to the controller's runner (e.g. ``checkpoint`` for rPB).
+    ``options`` go to the controller's runner (e.g. ``checkpoint`` for rPB); ``runner`` is its
+    ``"module:function"`` (default: the registry's), so that worker processes need no registry entry
+    made at run time.
     The trajectory comes back only for the scenarios of :data:`TRAJ_SCENARIOS`.
     The controller knows ``cfg``; the plant is the scenario's (model mismatch).
     The initial state is the plant's own operating point. Metrics use the
@@ -180,21 +168,22 @@ def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None
     plant = sc.plant_cfg(cfg)
     t0 = time.perf_counter()
     eta0, base = _base_trajectory(cfg, sc)
-    if task.controller == "base":
+    if task.controller == registry.reference().name:
         traj = base
     else:
         t0 = time.perf_counter()
-        traj = get_runner(task.controller)(cfg, sc.profile, eta0, plant_cfg=plant, **(options or {}))
+        run = registry.runner(runner or task.controller)
+        traj = run(cfg, sc.profile, eta0, plant_cfg=plant, **(options or {}))
     wall = time.perf_counter() - t0
     metrics = scenario_metrics(traj, plant or cfg, sc.fault, base, sc.settled_after)
     return _record(task, metrics, wall), traj if sc.name in TRAJ_SCENARIOS else None
 
 
-def _guarded_task(cfg: Config, task: Task, options: dict[str, Any] | None
+def _guarded_task(cfg: Config, task: Task, options: dict[str, Any] | None, runner: str | None
                   ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """:func:`run_task`, with an error turned into a record (``error``: the message) instead of stopping the suite."""
     try:
-        return run_task(cfg, task, options)
+        return run_task(cfg, task, options, runner)
     except Exception as exc:  # noqa: BLE001 - one broken run must not lose the others
         return _record(task, {}, math.nan, error=f"{type(exc).__name__}: {exc}"), None
 
@@ -209,7 +198,7 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
     """
     if not tasks:
         return
-    bounds = importlib.import_module("ocp.bounds")
+    bounds = importlib.import_module(registry.bound().runner)
     if any(t.scenario.plant for t in tasks):
         raise ValueError("the OCP bound is computed on the model; drop mismatch scenarios from its selection")
     sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers,
@@ -228,6 +217,12 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
         yield task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None
 
 
+def _runner_path(task: Task) -> str | None:
+    """The registered runner of a task's controller; None for an unknown one (its run then fails by name)."""
+    c = registry.REGISTRY.get(task.controller)
+    return c.runner if c is not None else None
+
+
 def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
                       options: dict[str, dict[str, Any]]
                       ) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
@@ -236,17 +231,19 @@ def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: s
         from distributed import Client, as_completed
 
         with Client(scheduler) as client:
-            futures = [client.submit(_guarded_task, cfg, t, options.get(t.controller), pure=False) for t in tasks]
+            futures = [client.submit(_guarded_task, cfg, t, options.get(t.controller), _runner_path(t), pure=False)
+                       for t in tasks]
             for fut in as_completed(futures):
                 yield fut.result()
         return
     if workers <= 1:
         for t in tasks:
-            yield _guarded_task(cfg, t, options.get(t.controller))
+            yield _guarded_task(cfg, t, options.get(t.controller), _runner_path(t))
         return
     # spawn, not fork: the workers load torch and OpenMP runtimes that do not survive a fork
     with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending: set[Future] = {pool.submit(_guarded_task, cfg, t, options.get(t.controller)) for t in tasks}
+        pending: set[Future] = {pool.submit(_guarded_task, cfg, t, options.get(t.controller), _runner_path(t))
+                                for t in tasks}
         try:
             while pending:
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -274,7 +271,9 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
     # the costly runs first, so that the cheap ones fill the workers while they finish
-    closed = sorted((t for t in todo if t.controller != OCP), key=lambda t: t.controller not in COSTLY)
+    ocp = registry.bound().name
+    costly = {c.name for c in registry.REGISTRY.values() if c.costly}
+    closed = sorted((t for t in todo if t.controller != ocp), key=lambda t: t.controller not in costly)
     by_stem = {t.stem: t for t in todo}
     failed: dict[str, dict[str, Any]] = {}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
@@ -286,7 +285,7 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
             else:
                 folder.write(task, record, traj)
             bar.update()
-        for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == OCP], workers,
+        for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == ocp], workers,
                                                scheduler, progress):
             folder.write(task, record, traj)
             bar.update()

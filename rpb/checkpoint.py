@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,6 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from afe import __version__
 from ocp.atomic import atomic_write
 from ocp.params import Config, ConfigError, config_hash
 
@@ -73,7 +73,7 @@ def save(path: str | Path, cfg: Config, model: RpbModel, info: dict[str, Any] | 
         "dims": json.dumps(dims(cfg)),
         "config_hash": config_hash(cfg, MODEL_SECTIONS),
         "config": json.dumps(sections, sort_keys=True),
-        "version": __version__,
+        "version": version("afe-rpb"),
         "train_seed": str(cfg.train.seed),
         "scenario_seed": str(cfg.scenarios.train_seed),
         "info": json.dumps(info or {}),

@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from afe.controllers import get_runner
+from compare.controllers import runner as get_runner
 from compare.scenarios import select
-from compare.suite import RunFolder, Task, available_controllers, run_key, run_suite
+from compare.controllers import availability
+from compare.suite import RunFolder, Task, run_key, run_suite
 from ocp.metrics import trajectory_metrics
 from ocp.params import load_config
 from ocp.steady_state import operating_point
@@ -129,7 +130,7 @@ def test_dask_scheduler_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) 
 
 
 def test_ocp_bound_in_the_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    if available_controllers()["ocp"] != "ok":
+    if availability()["ocp"] != "ok":
         pytest.skip("ocp.bounds is not available yet")
     monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))   # bounds are cached there
     cfg_path = tmp_path / "tiny.toml"

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from afe.controllers import get_runner
+from compare.controllers import runner as get_runner
 from ocp.closed_loop import simulate
 from ocp.metrics import trajectory_metrics
 from ocp.params import Config, MpcParams

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from afe.controllers import run_base
+from compare.controllers import run_base
 from ocp.params import Config, RenParams
 from ocp.scenarios import balanced, disturbance, phase_drop
 from rpb.export import SHIPPED, run_rpb

@@ -1,0 +1,202 @@
+"""The claims the report checks: a table of claim definitions, evaluated once on the evidence of a run.
+
+The evidence (:class:`Evidence`) is computed once from the suite's records and
+the kept trajectories of the test profile: window metrics, spectra, the
+residual between the faults, the modulation at the onset. Each claim
+(:class:`ClaimDef`) names the evidence it needs and reads it; a claim whose
+evidence is missing from the run is "not measured". Adding a claim is one
+:class:`ClaimDef` in :data:`CLAIMS` (and, if it needs a figure that is not
+there yet, one field of :class:`Evidence`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+from ocp.metrics import trajectory_metrics
+from ocp.params import Config
+from ocp.scenarios import Profile
+
+from . import controllers as registry
+from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
+
+__all__ = ["PAPER_CONTROLLER", "Claim", "ClaimDef", "Evidence", "gather", "CLAIMS", "check"]
+
+#: the controller the paper's claims are about
+PAPER_CONTROLLER = "rpb"
+Trajs = dict[str, dict[str, np.ndarray]]
+Metrics = dict[str, float]
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim, what was measured here, and whether it holds."""
+
+    claim: str
+    measured: str
+    verdict: str
+
+
+@dataclass(frozen=True)
+class Evidence:
+    """Everything the claims read, computed once; a field is None where the run lacks its inputs.
+
+    Attributes
+    ----------
+    cfg, profile : the configuration and the test profile (two faults)
+    records : the suite's records
+    base_f1, base_f2, rpb_f1, rpb_f2 : metrics of the base controller and of rPB on each fault of the
+        test profile with its recovery, up to the next event
+    rpb_full : rPB's metrics on the whole test profile, with the current peaks of
+        :func:`compare.metrics.scenario_metrics`
+    between : :func:`compare.metrics.residual` of rPB against the base up to the second fault
+    spectrum_base, spectrum_rpb : :func:`compare.metrics.current_spectrum` over the first fault
+    onset_mg : max abs(m_g) of rPB and of the base in the first two grid periods of fault 1, the base's
+        mean there and in the grid period before
+    """
+
+    cfg: Config
+    profile: Profile
+    records: list[dict[str, Any]]
+    base_f1: Metrics | None = None
+    base_f2: Metrics | None = None
+    rpb_f1: Metrics | None = None
+    rpb_f2: Metrics | None = None
+    rpb_full: Metrics | None = None
+    between: Metrics | None = None
+    spectrum_base: Metrics | None = None
+    spectrum_rpb: Metrics | None = None
+    onset_mg: tuple[float, float, float, float] | None = None
+
+
+def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
+    """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
+    ev = Evidence(cfg, profile, records)
+    base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
+    f1, f2 = profile.faults[0], profile.faults[1]
+    win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
+
+    def on(tr: dict[str, np.ndarray], win: tuple[int, int]) -> Metrics:
+        return trajectory_metrics(slice_trajectory(tr, *win), cfg)
+
+    if base is not None:
+        ev = dataclasses.replace(ev, base_f1=on(base, win1), base_f2=on(base, win2),
+                                 spectrum_base=current_spectrum(base, cfg, f1.start, f1.end))
+    if rpb is not None:
+        ev = dataclasses.replace(ev, rpb_f1=on(rpb, win1), rpb_f2=on(rpb, win2),
+                                 rpb_full={**trajectory_metrics(rpb, cfg), **scenario_metrics(rpb, cfg, None)},
+                                 spectrum_rpb=current_spectrum(rpb, cfg, f1.start, f1.end))
+    if base is not None and rpb is not None:
+        per = cfg.drive.steps_per_period
+        onset, pre = slice(f1.start, f1.start + 2 * per), slice(f1.start - per, f1.start)
+        mb, mr = modulation_norm(base), modulation_norm(rpb)
+        ev = dataclasses.replace(
+            ev, between=residual(slice_trajectory(rpb, 0, f2.start), slice_trajectory(base, 0, f2.start), cfg,
+                                 f1.end),
+            onset_mg=(float(mr[onset].max()), float(mb[onset].max()), float(mb[onset].mean()),
+                      float(mb[pre].mean())))
+    return ev
+
+
+@dataclass(frozen=True)
+class ClaimDef:
+    """A claim: its text, the :class:`Evidence` fields it needs, what it reports and when it holds."""
+
+    claim: str
+    needs: tuple[str, ...]
+    measured: Callable[[Evidence], str]
+    holds: Callable[[Evidence], bool]
+
+
+def _ratios(ev: Evidence, freqs: tuple[int, ...], axes: str) -> dict[str, float]:
+    """rPB over base spectral peaks, ``{"alpha 150": ratio, ...}``."""
+    sb, sr = ev.spectrum_base, ev.spectrum_rpb
+    name = {"a": "alpha", "b": "beta"}
+    return {f"{name[ax]} {f}": sr[f"i_{ax}_peak_{f}"] / sb[f"i_{ax}_peak_{f}"] for ax in axes for f in freqs}
+
+
+def _f2_duration(ev: Evidence) -> float:
+    f2 = ev.profile.faults[1]
+    return (f2.end - f2.start) * ev.cfg.drive.h
+
+
+def _period(ev: Evidence) -> float:
+    return ev.cfg.drive.steps_per_period * ev.cfg.drive.h
+
+
+#: the claims of paper Section 4, in the order of the paper
+CLAIMS: tuple[ClaimDef, ...] = (
+    ClaimDef("with rPB, v_dc never goes below 0.975 v_ref (test profile)", ("rpb_full",),
+             lambda ev: f"rPB v_dc min {ev.rpb_full['v_dc_min']:.1f} V (bound {ev.cfg.drive.v_min:.0f} V)",
+             lambda ev: ev.rpb_full["v_dc_min"] >= ev.cfg.drive.v_min),
+    ClaimDef("without rPB, v_dc goes below 4800 V in the first fault", ("base_f1",),
+             lambda ev: f"base v_dc min {ev.base_f1['v_dc_min']:.1f} V; "
+                        f"{1e3 * ev.base_f1['time_below_v_low']:.0f} ms below 4800 V",
+             lambda ev: ev.base_f1["time_below_v_low"] > 0),
+    ClaimDef("without rPB, the band is violated for more than 300 ms in the first fault", ("base_f1",),
+             lambda ev: f"base longest violation {1e3 * ev.base_f1['longest_violation']:.0f} ms, "
+                        f"{1e3 * ev.base_f1['time_outside_band']:.0f} ms in all",
+             lambda ev: ev.base_f1["longest_violation"] > 0.3),
+    ClaimDef("in the second fault the base controller mostly keeps v_dc within the band", ("base_f2",),
+             lambda ev: f"base outside band {1e3 * ev.base_f2['time_outside_band']:.0f} ms of a "
+                        f"{1e3 * _f2_duration(ev):.0f} ms fault; v_dc min {ev.base_f2['v_dc_min']:.1f} V",
+             lambda ev: ev.base_f2["time_outside_band"] < 0.5 * _f2_duration(ev)),
+    ClaimDef("in the second fault rPB keeps v_dc closer to its nominal value than the base", ("rpb_f2", "base_f2"),
+             lambda ev: f"v_dc min: rPB {ev.rpb_f2['v_dc_min']:.1f} V, base {ev.base_f2['v_dc_min']:.1f} V",
+             lambda ev: ev.rpb_f2["v_dc_min"] > ev.base_f2["v_dc_min"]),
+    ClaimDef("between the faults the trajectories with and without rPB converge to the same one", ("between",),
+             lambda ev: f"last period before fault 2: max dv_dc {ev.between['residual_v_dc']:.3g} V, "
+                        f"max d i_g {ev.between['residual_i_g']:.3g} A (peak dv_dc after fault 1 "
+                        f"{ev.between['residual_v_dc_peak']:.3g} V)",
+             lambda ev: ev.between["residual_v_dc"] < 1e-3 * ev.cfg.drive.v_ref
+             and ev.between["residual_i_g"] < 1e-3 * ev.cfg.drive.i_max),
+    ClaimDef("with rPB, |i_g| exceeds i_max only in brief, minor peaks (here: none longer than a grid period, "
+             "none above 1.05 i_max)", ("rpb_full",),
+             lambda ev: f"rPB max abs(i_g) {ev.rpb_full['i_g_max']:.0f} A "
+                        f"({ev.rpb_full['i_g_max'] / ev.cfg.drive.i_max:.3f} i_max), "
+                        f"{1e3 * ev.rpb_full['time_above_i_max']:.1f} ms above in all, longest "
+                        f"{1e3 * ev.rpb_full['longest_above_i_max']:.1f} ms",
+             lambda ev: ev.rpb_full["longest_above_i_max"] <= _period(ev)
+             and ev.rpb_full["i_g_max"] <= 1.05 * ev.cfg.drive.i_max),
+    ClaimDef("the 150 Hz and 250 Hz harmonics are similar with and without rPB (here: ratio within 0.67..1.5)",
+             ("spectrum_base", "spectrum_rpb"),
+             lambda ev: "rPB/base: " + ", ".join(f"{k} Hz {v:.2f}" for k, v in _ratios(ev, (150, 250), "ab").items()),
+             lambda ev: all(0.67 <= v <= 1.5 for v in _ratios(ev, (150, 250), "ab").values())),
+    ClaimDef("with rPB, peaks appear at 550 Hz and 650 Hz in i_g beta, well below the 50 Hz peak "
+             "(here: above the base's, below 10 % of 50 Hz)", ("spectrum_base", "spectrum_rpb"),
+             lambda ev: "; ".join(f"beta {f} Hz: rPB {ev.spectrum_rpb[f'i_b_peak_{f}']:.1f} A, "
+                                  f"base {ev.spectrum_base[f'i_b_peak_{f}']:.1f} A" for f in (550, 650))
+             + f"; rPB beta 50 Hz {ev.spectrum_rpb['i_b_peak_50']:.0f} A",
+             lambda ev: all(v > 1.0 for v in _ratios(ev, (550, 650), "b").values())
+             and all(ev.spectrum_rpb[f"i_b_peak_{f}"] < 0.1 * ev.spectrum_rpb["i_b_peak_50"] for f in (550, 650))),
+    ClaimDef("the speed drops by at most about 0.1 %, the same with and without rPB "
+             "(here: <= 0.15 %, differing by <= 10 %)", ("base_f1", "rpb_f1"),
+             lambda ev: f"base {ev.base_f1['speed_drop_pct']:.4f} %, rPB {ev.rpb_f1['speed_drop_pct']:.4f} %",
+             lambda ev: max(ev.base_f1["speed_drop_pct"], ev.rpb_f1["speed_drop_pct"]) <= 0.15
+             and abs(ev.base_f1["speed_drop_pct"] - ev.rpb_f1["speed_drop_pct"]) <= 0.1 * ev.base_f1["speed_drop_pct"]),
+    ClaimDef("at the fault onset |m_g| reaches its limit with rPB, while the base's decreases "
+             "(here: first two grid periods of fault 1; the base's mean there below its mean in the period before)",
+             ("onset_mg",),
+             lambda ev: f"max abs(m_g): rPB {ev.onset_mg[0]:.4f}, base {ev.onset_mg[1]:.4f} "
+                        f"(limit {ev.cfg.drive.m_max:.4f}); base mean {ev.onset_mg[2]:.4f} vs "
+                        f"{ev.onset_mg[3]:.4f} before",
+             lambda ev: ev.onset_mg[0] >= (1 - 1e-6) * ev.cfg.drive.m_max and ev.onset_mg[1] < ev.cfg.drive.m_max
+             and ev.onset_mg[2] < ev.onset_mg[3]),
+)
+
+
+def _verdict(ok: bool | None) -> str:
+    return "not measured" if ok is None else ("holds" if ok else "does not hold")
+
+
+def check(ev: Evidence, claims: tuple[ClaimDef, ...] = CLAIMS) -> list[Claim]:
+    """Each claim's measurement and verdict ("not measured" where its evidence is missing)."""
+    out = []
+    for c in claims:
+        have = all(getattr(ev, f) is not None for f in c.needs)
+        out.append(Claim(c.claim, c.measured(ev) if have else "-", _verdict(bool(c.holds(ev)) if have else None)))
+    return out

@@ -1,0 +1,170 @@
+"""The registry of controllers: one record per controller that ``afe simulate`` and ``afe compare`` run.
+
+Adding a controller is one :func:`register` call below (its runner lives in
+the module that owns it). The suite, the run key, the command line, the
+report's tables and figures all read the records; nothing else names a
+controller.
+
+Every runner has the signature
+``run(cfg, profile, eta0, *, plant_cfg=None, **options) -> dict`` and returns
+the trajectory dict of :func:`ocp.closed_loop.simulate` (``eta`` (T+1, 10),
+``u`` (T, 2), ``d`` (T, 3), ``signals`` (T, n)) plus, where it has them,
+``step_time`` (T,) seconds of computation per control step. ``cfg`` is the
+model the controller knows; ``plant_cfg`` (default ``cfg``) is the drive it
+acts on, for model-mismatch studies. Runners are imported only when used.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ocp.closed_loop import simulate
+from ocp.params import Config
+from ocp.scenarios import Profile, disturbance
+
+__all__ = ["Controller", "REGISTRY", "ROOT", "register", "get", "runner", "reference", "bound", "closed_loop",
+           "availability", "run_base"]
+
+#: the repository root, against which ``depends`` and ``needs`` are resolved
+ROOT = Path(__file__).resolve().parent.parent
+ROLES = ("reference", "controller", "bound")
+
+
+@dataclass(frozen=True)
+class Controller:
+    """One controller of the suite.
+
+    Attributes
+    ----------
+    name : the name on the command line and in the report, e.g. ``"mpc-rti"``
+    runner : ``"module:function"`` of its runner (see the module docstring); for the
+        ``bound`` role, the module that computes the bounds of a list of profiles
+    label : what the legends and tables call it
+    style : matplotlib keyword arguments of its lines, as ``((key, value), ...)``
+    costly : True: it runs only on ``afe compare --costly-scenarios``
+    options : runner keywords the command line may set (``--option NAME.KEY=VALUE``)
+    depends : paths (files or folders, relative to the repository root) its results depend on;
+        their contents enter the run key of ``afe compare``
+    needs : files (relative to the repository root) that must exist for it to run, e.g. a shipped
+        checkpoint; an option given on the command line whose value is a file replaces them
+    role : ``"reference"`` (the base controller every other is compared with), ``"controller"``,
+        or ``"bound"`` (the offline OCP bound: not a closed-loop controller)
+    """
+
+    name: str
+    runner: str
+    label: str
+    style: tuple[tuple[str, Any], ...] = ()
+    costly: bool = False
+    options: tuple[str, ...] = ()
+    depends: tuple[str, ...] = ("ocp",)
+    needs: tuple[str, ...] = ()
+    role: str = "controller"
+
+    def __post_init__(self) -> None:
+        if self.role not in ROLES:
+            raise ValueError(f"controller {self.name!r}: role = {self.role!r} is invalid; valid: {', '.join(ROLES)}")
+        if ":" not in self.runner and self.role != "bound":
+            raise ValueError(f"controller {self.name!r}: runner = {self.runner!r} must read 'module:function'")
+
+    @property
+    def plot_style(self) -> dict[str, Any]:
+        """``style`` as keyword arguments, with ``label``."""
+        return {"label": self.label, **dict(self.style)}
+
+
+#: every registered controller by name, in registration order (the order of tables and legends)
+REGISTRY: dict[str, Controller] = {}
+
+
+def register(controller: Controller) -> Controller:
+    """Add ``controller`` to :data:`REGISTRY`; a name may be registered once."""
+    if controller.name in REGISTRY:
+        raise ValueError(f"controller {controller.name!r} is registered already")
+    REGISTRY[controller.name] = controller
+    return controller
+
+
+def get(name: str) -> Controller:
+    """The record of ``name``; a ValueError naming the valid ones otherwise."""
+    try:
+        return REGISTRY[name]
+    except KeyError:
+        raise ValueError(f"unknown controller {name!r}; valid: {', '.join(REGISTRY)}") from None
+
+
+def _import(path: str) -> Callable[..., dict[str, np.ndarray]]:
+    module, _, func = path.partition(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def runner(name_or_path: str) -> Callable[..., dict[str, np.ndarray]]:
+    """The runner of a registered controller, or of a ``"module:function"`` path (what worker processes get)."""
+    return _import(name_or_path if ":" in name_or_path else get(name_or_path).runner)
+
+
+def _with_role(role: str) -> Controller:
+    found = [c for c in REGISTRY.values() if c.role == role]
+    if len(found) != 1:
+        raise ValueError(f"the registry must hold exactly one {role!r} controller, it holds "
+                         f"{[c.name for c in found]}")
+    return found[0]
+
+
+def reference() -> Controller:
+    """The base controller: every other controller's residuals and differences are taken against it."""
+    return _with_role("reference")
+
+
+def bound() -> Controller:
+    """The offline OCP bound."""
+    return _with_role("bound")
+
+
+def closed_loop() -> list[str]:
+    """Names of the closed-loop controllers (what ``afe simulate`` can run)."""
+    return [c.name for c in REGISTRY.values() if c.role != "bound"]
+
+
+def availability(options: dict[str, dict[str, Any]] | None = None) -> dict[str, str]:
+    """``"ok"`` for every registered controller that can run now, otherwise why not.
+
+    A controller is unavailable when its runner's module does not import or a file it needs is
+    missing; a file given in ``options[name]`` replaces the controller's ``needs``.
+    """
+    status = {}
+    for c in REGISTRY.values():
+        given = [Path(v) for v in (options or {}).get(c.name, {}).values() if isinstance(v, (str, Path))]
+        needed = [p for p in given if p.suffix] or [ROOT / n for n in c.needs]
+        try:
+            module = c.runner.partition(":")[0]
+            importlib.import_module(module)
+            missing = [p for p in needed if not p.is_file()]
+            if missing:
+                raise FileNotFoundError(f"{missing[0]} is missing")
+            status[c.name] = "ok"
+        except (ImportError, FileNotFoundError) as exc:
+            status[c.name] = f"not available ({exc})"
+    return status
+
+
+def run_base(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+             **_: Any) -> dict[str, np.ndarray]:
+    """The PI cascade alone (``u = 0``) on the plant ``plant_cfg`` (default ``cfg``)."""
+    plant = plant_cfg or cfg
+    return simulate(plant, eta0, disturbance(profile, plant.drive))
+
+
+register(Controller("base", "compare.controllers:run_base", "base (PI cascade)", (("color", "tab:blue"),),
+                    role="reference"))
+register(Controller("rpb", "rpb.export:run_rpb", "rPB", (("color", "tab:orange"),), options=("checkpoint",),
+                    depends=("ocp", "rpb"), needs=("rpb/checkpoints/paper.safetensors",)))
+register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True))
+register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
+                    costly=True))
+register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), costly=True, role="bound"))

@@ -1,0 +1,117 @@
+"""The controller registry: one entry is all a new controller needs to run through the whole suite."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from afe.cli import main
+from compare import controllers as registry
+from compare import figures
+from compare.plan import parse_options
+from compare.suite import run_key
+from ocp.closed_loop import simulate
+from ocp.params import ConfigError, load_config
+from ocp.scenarios import disturbance
+
+SHORT = "[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n"
+
+
+def run_zero(cfg, profile, eta0, *, plant_cfg=None, **_: Any) -> dict[str, np.ndarray]:
+    """A controller that never acts: ``u = 0`` passed explicitly to the closed loop."""
+    plant = plant_cfg or cfg
+    d = disturbance(profile, plant.drive)
+    return simulate(plant, eta0, d, np.zeros((d.shape[0], 2)))
+
+
+def test_a_registered_controller_runs_through_the_suite_and_the_report(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    zero = registry.Controller("zero", f"{__name__}:run_zero", "never acts", (("color", "tab:purple"),),
+                               depends=("tests/test_compare_registry.py",))
+    monkeypatch.setitem(registry.REGISTRY, "zero", zero)
+    seen: dict[str, list[str]] = {}
+    for name in ("fig_cost_distribution", "fig_bound_traces"):
+        original = getattr(figures, name)
+
+        def spy(data, *args, _original=original, _name=name, **kwargs):
+            seen[_name] = list(data)
+            return _original(data, *args, **kwargs)
+
+        monkeypatch.setattr(figures, name, spy)
+    cfg_path = tmp_path / "short.toml"
+    cfg_path.write_text(SHORT)
+    out = tmp_path / "rep"
+    assert main(["compare", "--config", str(cfg_path), "--controllers", "base,zero",
+                 "--scenarios", "heldout:0-1,test_first,mismatch:0", "--workers", "1", "--out", str(out),
+                 "--no-progress"]) == 0
+    with open(out / "metrics.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    by = {(r["controller"], r["scenario"]): r for r in rows}
+    scenarios = {r["scenario"] for r in rows}
+    assert scenarios == {"heldout_000", "heldout_001", "test_first", "mismatch_C-20"}
+    metrics = [k for k in rows[0] if k not in ("controller", "scenario", "family", "wall_s")]
+    for s in scenarios:
+        for k in metrics:
+            b, z = by[("base", s)][k], by[("zero", s)][k]
+            if b == "" or z == "":
+                assert b == z, (s, k)
+            else:
+                assert float(z) == pytest.approx(float(b), rel=1e-12, abs=1e-12), (s, k)
+    report = (out / "report.md").read_text()
+    assert "| zero |" in report.split("## Per scenario family")[1]     # the family table
+    assert "| zero |" in report.split("## First fault")[1]            # the headline table of test_first
+    assert "zero" in seen["fig_cost_distribution"] and "zero" in seen["fig_bound_traces"]
+    assert figures._style("zero") == {"label": "never acts", "color": "tab:purple"}
+
+
+def test_the_run_key_follows_the_registry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A registered controller's ``depends`` enter the key: registering it, or editing its code, changes it."""
+    cfg = load_config(None)
+    monkeypatch.setattr(registry, "ROOT", tmp_path)
+    (tmp_path / "dep.py").write_text("x = 1\n")
+    before = run_key(cfg)
+    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("dep.py",)))
+    registered = run_key(cfg)
+    (tmp_path / "dep.py").write_text("x = 2\n")
+    edited = run_key(cfg)
+    assert len({before, registered, edited}) == 3
+    assert run_key(cfg, {"zero": {"k": "1"}}) != edited
+
+
+def test_registry_errors_name_what_is_allowed(monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ValueError, match="unknown controller 'nope'; valid: base, rpb"):
+        registry.get("nope")
+    with pytest.raises(ValueError, match="registered already"):
+        registry.register(registry.Controller("base", "a:b", "again"))
+    with pytest.raises(ValueError, match="role = 'boss' is invalid; valid: reference, controller, bound"):
+        registry.Controller("x", "a:b", "x", role="boss")
+    with pytest.raises(ConfigError, match="controller 'mpc' takes no options"):
+        parse_options(["mpc.checkpoint=x"])
+    with pytest.raises(ConfigError, match="must read NAME.KEY=VALUE"):
+        parse_options(["rpb-checkpoint"])
+    monkeypatch.setitem(registry.REGISTRY, "second-base", registry.Controller("second-base", "a:b", "b",
+                                                                              role="reference"))
+    with pytest.raises(ValueError, match="exactly one 'reference' controller"):
+        registry.reference()
+
+
+def test_a_missing_checkpoint_makes_a_controller_unavailable(tmp_path: Path) -> None:
+    status = registry.availability({"rpb": {"checkpoint": str(tmp_path / "none.safetensors")}})
+    assert status["rpb"].startswith("not available") and "none.safetensors is missing" in status["rpb"]
+    assert status["base"] == "ok"
+
+
+def test_the_packages_do_not_import_the_command_line_tool() -> None:
+    root = Path(__file__).resolve().parent.parent
+    out = subprocess.run(["git", "grep", "-n", "-E", r"import afe|from afe", "--", "ocp", "rpb", "compare"],
+                         cwd=root, capture_output=True, text=True)
+    assert out.stdout == ""
+    code = "import sys, compare.suite, compare.report, rpb.export, ocp.bounds; print('afe' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                          check=True).stdout.strip() == "False"
