@@ -39,27 +39,28 @@ from ocp.params import Config
 from ocp.pi_cascade import norm2
 from ocp.scenarios import fault_set
 from ocp.steady_state import operating_point
-from rpb.imc import Batch, RpbModel, make_batch, make_step, rollout, state_base
+from rpb.imc import (MLP_INPUTS, REN_MEASURED, Batch, RpbModel, input_scale, make_batch, make_step, rollout,
+                     state_base)
 from rpb.train import TRAIN_DTYPE
 
 
 def naive_rollout(model: RpbModel, batch: Batch, cfg: Config) -> torch.Tensor:
     """The reference: the loss of one rollout, eager and batch-major, loops over time and neurons."""
-    p = cfg.drive
     m = model.ren.matrices()
     n = model.ren.n_states
     C1, D12 = m.pre[:, :n], m.pre[:, n:]
     C2, D21, D22 = m.post[:2, :n], m.post[:2, n:n + model.ren.n_neurons], m.post[:2, n + model.ren.n_neurons:]
     A, B1, B2 = m.post[2:, :n], m.post[2:, n:n + model.ren.n_neurons], m.post[2:, n + model.ren.n_neurons:]
     base = torch.tensor(state_base(cfg), dtype=batch.d.dtype)
+    s_scale = torch.tensor(input_scale(cfg, REN_MEASURED), dtype=batch.d.dtype)
+    m_scale = torch.tensor(input_scale(cfg, MLP_INPUTS), dtype=batch.d.dtype)
     T, _, B = batch.d.shape
     eta = hat = batch.eta0.T
     x = torch.zeros(B, n, dtype=eta.dtype)
     total = 0.0
     for t in range(T):
         d, dn, sig = batch.d[t].T, batch.d_nom[t].T, batch.sigma[t].T
-        s = torch.stack([eta[:, 1] / p.v_ref, eta[:, 2] / p.i_max, eta[:, 3] / p.i_max, d[:, 1] / p.V_g,
-                         d[:, 2] / p.V_g], dim=1)
+        s = torch.stack([eta[:, 1], eta[:, 2], eta[:, 3], d[:, 1], d[:, 2]], dim=1) * s_scale  # REN_MEASURED
         r_in = torch.cat([(eta - hat) / base, sig * s], dim=1)
         b = x @ C1.T + r_in @ D12.T
         ws = []
@@ -69,8 +70,7 @@ def naive_rollout(model: RpbModel, batch: Batch, cfg: Config) -> torch.Tensor:
         w = torch.stack(ws, 1)
         y = x @ C2.T + w @ D21.T + r_in @ D22.T
         x = x @ A.T + w @ B1.T + r_in @ B2.T
-        z = torch.stack([d[:, 1] / p.V_g, d[:, 2] / p.V_g, eta[:, 1] / p.v_ref, eta[:, 2] / p.i_max,
-                         eta[:, 3] / p.i_max, d[:, 0] / p.tau_max], dim=1)
+        z = torch.stack([d[:, 1], d[:, 2], eta[:, 1], eta[:, 2], eta[:, 3], d[:, 0]], dim=1) * m_scale  # MLP_INPUTS
         for k, (W, bias) in enumerate(model.mlp.params()):
             z = z @ W.T + bias
             z = torch.tanh(z) if k == 2 else torch.sigmoid(z)

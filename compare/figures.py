@@ -46,13 +46,13 @@ def _time(n: int, cfg: Config) -> np.ndarray:
 
 
 def fig_vdc(trajs: Trajs, cfg: Config, path: Path) -> Path:
-    """``v_dc`` of each controller with the +-2.5 % band and the 4800 V line (paper Fig. 'vdc_profile')."""
+    """``v_dc`` of each controller with the band and the ``drive.v_low`` line (paper Fig. 'vdc_profile')."""
     p = cfg.drive
     fig, ax = plt.subplots(figsize=(10, 3.6))
     for name, tr in trajs.items():
         ax.plot(_time(len(tr["eta"]), cfg), tr["eta"][:, 1], lw=0.9, **_style(name))
     ax.axhspan(p.v_min, p.v_max, color="g", alpha=0.12, label="band")
-    ax.axhline(4800.0, color="r", ls=":", lw=0.8, label="4800 V")
+    ax.axhline(p.v_low, color="r", ls=":", lw=0.8, label=f"{p.v_low:.0f} V")
     ax.set(xlabel="t [s]", ylabel="v_dc [V]")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)

@@ -33,7 +33,7 @@ def plot_trajectories(trajs: dict[str, dict[str, np.ndarray]], cfg: Config, path
             ax[2].plot(t[:-1], np.hypot(s[:, k_m], s[:, k_m + 1]), lw=0.8, label=label)
         ax[3].plot(t, eta[:, 0], lw=1, label=label)
     ax[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12, label="band")
-    ax[0].axhline(4800.0, color="r", ls=":", lw=0.8, label="4800 V")
+    ax[0].axhline(p.v_low, color="r", ls=":", lw=0.8, label=f"{p.v_low:.0f} V")
     ax[1].axhline(p.i_max, color="r", ls="--", lw=0.8, label="i_max")
     ax[2].axhline(p.m_max, color="r", ls="--", lw=0.8, label="limit")
     for a, lab in zip(ax, ["v_dc [V]", "|i_g| [A]", "|m_g|", "w [rad/s]"]):

@@ -36,7 +36,8 @@ from .closed_loop import SIGNALS, closed_loop_function, signals_function
 from .params import Config
 from .plant import plant_step
 from .scenarios import balanced, disturbance
-from .steady_state import dq_map_function, rotate_currents
+from .frames import rotate_currents
+from .steady_state import analytic_guess, dq_fixed_point, dq_map_function, nominal_disturbance
 
 __all__ = ["DQ_STATES", "DQ_INPUTS", "DQ_OUTPUTS", "Linearization", "equilibrium", "linearize_dq",
            "plant_current_jacobian", "poincare", "floquet_check"]
@@ -88,26 +89,11 @@ class Linearization:
         return np.asarray(self.sys.C)[DQ_OUTPUTS.index(name), :]
 
 
-def _nominal_d(cfg: Config) -> np.ndarray:
-    p = cfg.drive
-    return np.array([p.tau_l, p.V_g, 0.0])
-
-
-def _guess(cfg: Config) -> np.ndarray:
-    """Analytic steady state of the continuous-time loop: the Newton start."""
-    p, c = cfg.drive, cfg.controller
-    power = p.tau_l * p.w_ref
-    i_d = power / p.V_g
-    # the integrators supply the torque and the cross-coupling voltage w_g L i_d
-    xi_q = -2 * math.pi * p.f_grid * p.L * i_d / abs(c.K_Ii)
-    return np.array([p.w_ref, p.v_ref, i_d, 0.0, -(p.tau_l + p.D * p.w_ref) / c.K_Iw,
-                     power / p.v_ref, 0.0, xi_q, 0.0, power / p.v_ref])
-
-
 def equilibrium(cfg: Config) -> np.ndarray:
     """(10,) fixed point of the dq map for the balanced grid and nominal load.
 
-    Newton (CasADi ``rootfinder``) from :func:`_guess`; for a stable preset it
+    Newton (:func:`ocp.steady_state.dq_fixed_point`) from
+    :func:`ocp.steady_state.analytic_guess`; for a stable preset it
     is :func:`ocp.steady_state.operating_point`, and unlike that it needs no
     settling simulation, so it also exists for unstable gains.
 
@@ -116,17 +102,7 @@ def equilibrium(cfg: Config) -> np.ndarray:
     ValueError
         if Newton does not converge (no equilibrium near the nominal one).
     """
-    z = ca.SX.sym("z", 10)
-    g = ca.Function("g", [z], [dq_map_function(cfg)(z, ca.DM.zeros(2), ca.DM(_nominal_d(cfg))) - z])
-    solver = ca.rootfinder("equilibrium", "newton", g, {"abstol": 1e-10, "max_iter": 50,
-                                                        "error_on_fail": True})
-    try:
-        zs = np.asarray(solver(_guess(cfg))).ravel()
-    except RuntimeError as exc:
-        raise ValueError(f"no operating point found near the nominal one (Newton failed: {exc})") from None
-    if not np.all(np.isfinite(zs)):
-        raise ValueError("no operating point found near the nominal one (Newton gave non-finite values)")
-    return zs
+    return dq_fixed_point(cfg, analytic_guess(cfg))
 
 
 def linearize_dq(cfg: Config, z: np.ndarray | None = None) -> Linearization:
@@ -144,7 +120,7 @@ def linearize_dq(cfg: Config, z: np.ndarray | None = None) -> Linearization:
     :data:`DQ_OUTPUTS` (signals at step t, so ``D`` is their feedthrough).
     """
     z = equilibrium(cfg) if z is None else np.asarray(z, dtype=float)
-    d = _nominal_d(cfg)
+    d = nominal_disturbance(cfg)
     zs, us, ds = ca.SX.sym("z", 10), ca.SX.sym("u", 2), ca.SX.sym("d", 3)
     nxt = dq_map_function(cfg)(zs, us, ds)
     # at grid angle 0 the alpha-beta signals are the dq signals
@@ -171,12 +147,12 @@ def plant_current_jacobian(cfg: Config, z: np.ndarray) -> np.ndarray:
     frame rotation of the dq map, the same equations as the closed loop.
     """
     p = cfg.drive
-    d = _nominal_d(cfg)
+    d = nominal_disturbance(cfg)
     sig = np.asarray(signals_function(cfg)(z, np.zeros(2), d)).ravel()
     tau_m, m_d, m_q = (float(sig[SIGNALS.index(k)]) for k in ("tau_m", "m_a", "m_b"))
     zs = ca.SX.sym("z", 10)
     nxt = plant_step(zs[0], zs[1], zs[2], zs[3], tau_m, m_d, m_q, d[0], d[1], d[2], p)
-    full = rotate_currents(ca.vertcat(*nxt, ca.SX.zeros(6)), -2 * math.pi * p.f_grid * p.h)
+    full = rotate_currents(ca.vertcat(*nxt, ca.SX.zeros(6)), -p.w_grid * p.h)
     jac = ca.Function("plant_jacobian", [zs], [ca.jacobian(full, zs[2:4])])
     return np.asarray(jac(z))
 

@@ -22,10 +22,11 @@ def longest_run(mask: np.ndarray) -> int:
     return int((ends - starts).max())
 
 
-def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config, v_low: float = 4800.0) -> dict[str, float]:
+def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, float]:
     """Constraint, speed and cost figures of a trajectory from :func:`ocp.closed_loop.simulate`.
 
-    Times are in seconds; ``time_*`` count the states at steps 1..T.
+    Times are in seconds; ``time_*`` count the states at steps 1..T (``time_below_v_low``: below
+    ``drive.v_low``).
     """
     p = cfg.drive
     eta = traj["eta"][1:]
@@ -39,7 +40,7 @@ def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config, v_low: float = 
         "v_dc_max": float(v_dc.max()),
         "time_outside_band": float(outside.sum() * p.h),
         "longest_violation": float(longest_run(outside) * p.h),
-        "time_below_v_low": float((v_dc < v_low).sum() * p.h),
+        "time_below_v_low": float((v_dc < p.v_low).sum() * p.h),
         "i_g_max": float(i_norm.max()),
         "time_above_i_max": float((i_norm > p.i_max).sum() * p.h),
         "speed_drop_pct": float(100.0 * (w0 - w.min()) / w0),

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from .closed_loop import SIGNALS, closed_loop_function, signals_function, simulate
+from .frames import rotate
 from .nlp import PlantNlp, build_nlp
 from .params import Config
 from .scenarios import Profile, disturbance
@@ -67,9 +68,7 @@ def held_disturbance(d_t: np.ndarray, n: int, cfg: Config) -> np.ndarray:
     nominal grid frequency ``f``: ``v_g(t+k) = Rot(2 pi f h k) v_g(t)``, k = 0..n-1.
     """
     p = cfg.drive
-    theta = 2 * np.pi * p.f_grid * p.h * np.arange(n)
-    c, s = np.cos(theta), np.sin(theta)
-    return np.column_stack([np.full(n, d_t[0]), c * d_t[1] - s * d_t[2], s * d_t[1] + c * d_t[2]])
+    return np.column_stack([np.full(n, d_t[0]), *rotate(d_t[1], d_t[2], p.w_grid * p.h * np.arange(n))])
 
 
 def _shift(v: np.ndarray, width: int) -> np.ndarray:

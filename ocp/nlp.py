@@ -95,9 +95,10 @@ from .backends import CASADI, NUMPY, Ops
 from .closed_loop import SIGNALS, simulate, step
 from .loss import stage_loss
 from .params import Config
+from .per_unit import state_scale
 from .plant import plant_step
 
-__all__ = ["smooth_ops", "state_scale", "exact_cost", "OcpSolution", "PlantNlp", "ClosedLoopNlp", "build_nlp"]
+__all__ = ["smooth_ops", "exact_cost", "OcpSolution", "PlantNlp", "ClosedLoopNlp", "build_nlp"]
 
 NX = 10
 _INF = math.inf
@@ -123,13 +124,6 @@ def smooth_ops(smoothing: float) -> Ops:
 
     return Ops("casadi-smooth", ca.sqrt, lambda a, b: 0.5 * (a + b - root(a, b)),
                lambda a, b: 0.5 * (a + b + root(a, b)))
-
-
-def state_scale(cfg: Config) -> np.ndarray:
-    """(10,) per-unit scale of each state of ``eta`` (Ipopt scales poorly on SI values)."""
-    p, c = cfg.drive, cfg.controller
-    return np.array([p.w_ref, p.v_ref, p.i_max, p.i_max, p.tau_max / c.K_Iw, p.i_max, c.xi_i_max, c.xi_i_max,
-                     p.band * p.v_ref, p.i_max])
 
 
 def exact_cost(eta: np.ndarray, cfg: Config) -> float:
@@ -234,6 +228,8 @@ def _check_inputs(eta0: np.ndarray, d: np.ndarray, steps: int) -> tuple[np.ndarr
 _PX, _PC, _PQ = 8, 5, 6
 #: indices in eta of the controller states the plant NLP carries (xi_w is u-independent: a parameter)
 _CTRL = slice(5, 10)
+#: the electrical states [v_dc, i_a, i_b] in eta
+_ELEC = slice(1, 4)
 
 
 @lru_cache(maxsize=16)
@@ -309,8 +305,7 @@ class PlantNlp:
         return w[:, :2].copy(), w[:, 2:5] * self._scale()
 
     def _scale(self) -> np.ndarray:
-        p = self.cfg.drive
-        return np.array([p.v_ref, p.i_max, p.i_max])
+        return state_scale(self.cfg)[_ELEC]
 
     def _ctrl_scale(self) -> np.ndarray:
         return state_scale(self.cfg)[_CTRL]
@@ -347,7 +342,7 @@ def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool
                  cascade: bool) -> PlantNlp:
     t0 = time.perf_counter()
     p = cfg.drive
-    scale = ca.DM([p.v_ref, p.i_max, p.i_max])
+    scale = ca.DM(state_scale(cfg)[_ELEC])
     nc = _PC if cascade else 0
     z = ca.SX.sym("z", 3 + nc)  # [x/scale (3), c/scale (nc)] at step t
     w = ca.SX.sym("w", _PX + nc)

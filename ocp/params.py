@@ -126,6 +126,7 @@ class DriveParams(_Section):
     w_ref: float = _f(125.66, "pos", "speed reference, rad/s")
     Q_ref: float = _f(0.0, "any", "reactive-power reference, var")
     band: float = _f(0.025, "unit", "half-width of the v_dc band, per unit of v_ref")
+    v_low: float = _f(4800.0, "pos", "the paper's deep-sag line of v_dc (metric time_below_v_low, figures), V")
     m_max: float = _f(1.0 / math.sqrt(2.0), "pos", "modulation-vector norm limit")
 
     @property
@@ -140,6 +141,11 @@ class DriveParams(_Section):
     @property
     def v_max(self) -> float:
         return (1.0 + self.band) * self.v_ref
+
+    @property
+    def w_grid(self) -> float:
+        """Grid angular frequency ``2 pi f_grid``, rad/s."""
+        return 2 * math.pi * self.f_grid
 
     @property
     def steps_per_period(self) -> int:

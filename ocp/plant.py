@@ -10,17 +10,7 @@ from typing import Any
 
 from .params import DriveParams
 
-__all__ = ["plant_step", "converter_powers"]
-
-
-def converter_powers(v_dc: Any, i_a: Any, i_b: Any, m_a: Any, m_b: Any) -> tuple[Any, Any]:
-    """Power the converter takes from the AC side and gives to the DC side, W.
-
-    ``m_g' i_g v_dc`` both: the average-switch model is lossless, which is the
-    energy balance the tests check.
-    """
-    p_ac = (m_a * i_a + m_b * i_b) * v_dc
-    return p_ac, p_ac
+__all__ = ["plant_step"]
 
 
 def plant_step(w: Any, v_dc: Any, i_a: Any, i_b: Any, tau_m: Any, m_a: Any, m_b: Any,

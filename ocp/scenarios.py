@@ -88,7 +88,7 @@ class Profile:
 def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False) -> np.ndarray:
     """(T, 2) grid voltage alpha-beta, V; ``nominal=True`` ignores the faults."""
     t = np.arange(profile.steps) * p.h
-    theta = 2 * math.pi * p.f_grid * t
+    theta = p.w_grid * t
     amp = math.sqrt(2.0 / 3.0) * p.V_g
     scale = np.ones((profile.steps, 3))
     if not nominal:

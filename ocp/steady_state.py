@@ -4,14 +4,15 @@ The closed loop is equivariant under rotations of the alpha-beta plane (R and
 L are scalar per axis, the controller works in the frame of ``v_g``), so with
 the currents expressed in the frame of ``v_g`` the balanced grid gives a
 time-invariant map ``z+ = Rot(-w_g h) F(z, u, d)`` whose fixed point is the
-periodic steady state of the alpha-beta loop. We solve it with Newton
-(CasADi ``rootfinder``) from a settled simulation and cache it per config.
+periodic steady state of the alpha-beta loop. :func:`dq_fixed_point` solves
+it with Newton (CasADi ``rootfinder``); :func:`operating_point` starts it from
+a settled simulation and caches it per config, :func:`ocp.linearize.equilibrium`
+starts it from :func:`analytic_guess` (no simulation, so unstable gains too).
 """
 
 from __future__ import annotations
 
 import json
-import math
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -21,25 +22,17 @@ import numpy as np
 
 from .atomic import atomic_write
 from .closed_loop import closed_loop_function, simulate
+from .frames import rotate_currents
 from .params import Config, config_hash
 from .scenarios import balanced, disturbance
 
-__all__ = ["dq_map_function", "operating_point", "cache_dir", "rotate_currents"]
+__all__ = ["dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point", "operating_point",
+           "cache_dir"]
 
 
 def cache_dir() -> Path:
     """Cache folder: ``$AFE_CACHE_DIR`` or ``~/.cache/afe-rpb``."""
     return Path(os.environ.get("AFE_CACHE_DIR", Path.home() / ".cache" / "afe-rpb"))
-
-
-def rotate_currents(eta: np.ndarray | ca.SX, angle: float) -> np.ndarray | ca.SX:
-    """Rotate the grid-current components (indices 2, 3) of a state by ``angle`` rad."""
-    c, s = math.cos(angle), math.sin(angle)
-    if isinstance(eta, (ca.SX, ca.MX)):
-        return ca.vertcat(eta[0:2], c * eta[2] - s * eta[3], s * eta[2] + c * eta[3], eta[4:])
-    out = np.array(eta, dtype=float, copy=True)
-    out[..., 2], out[..., 3] = c * eta[..., 2] - s * eta[..., 3], s * eta[..., 2] + c * eta[..., 3]
-    return out
 
 
 @lru_cache(maxsize=16)
@@ -53,30 +46,54 @@ def dq_map_function(cfg: Config) -> ca.Function:
     u = ca.SX.sym("u", 2)
     d = ca.SX.sym("d", 3)
     nxt = closed_loop_function(cfg)(z, u, d)
-    dtheta = 2 * math.pi * cfg.drive.f_grid * cfg.drive.h
+    dtheta = cfg.drive.w_grid * cfg.drive.h
     return ca.Function("dq_map", [z, u, d], [rotate_currents(nxt, -dtheta)], ["z", "u", "d"], ["z_next"])
 
 
-def _initial_guess(cfg: Config) -> np.ndarray:
+def nominal_disturbance(cfg: Config) -> np.ndarray:
+    """(3,) ``d_dq = [tau_l, V_g, 0]`` of the balanced grid at nominal load (N m, V, V)."""
+    p = cfg.drive
+    return np.array([p.tau_l, p.V_g, 0.0])
+
+
+def analytic_guess(cfg: Config) -> np.ndarray:
+    """(10,) analytic steady state of the continuous-time loop (currents in dq): a Newton start."""
     p, c = cfg.drive, cfg.controller
     power = p.tau_l * p.w_ref
-    i_dc = power / p.v_ref
-    return np.array([p.w_ref, p.v_ref, power / p.V_g, 0.0, -(p.tau_l + p.D * p.w_ref) / c.K_Iw,
-                     i_dc, 0.0, 0.0, 0.0, i_dc])
+    i_d = power / p.V_g
+    # the integrators supply the torque and the cross-coupling voltage w_g L i_d
+    xi_q = -p.w_grid * p.L * i_d / abs(c.K_Ii)
+    return np.array([p.w_ref, p.v_ref, i_d, 0.0, -(p.tau_l + p.D * p.w_ref) / c.K_Iw,
+                     power / p.v_ref, 0.0, xi_q, 0.0, power / p.v_ref])
+
+
+def dq_fixed_point(cfg: Config, z0: np.ndarray) -> np.ndarray:
+    """(10,) fixed point of the dq map (balanced grid, nominal load, ``u = 0``) by Newton from ``z0`` (10,).
+
+    Raises
+    ------
+    ValueError
+        if Newton does not converge (no operating point near ``z0``).
+    """
+    z = ca.SX.sym("z", 10)
+    g = ca.Function("g", [z], [dq_map_function(cfg)(z, ca.DM.zeros(2), ca.DM(nominal_disturbance(cfg))) - z])
+    solver = ca.rootfinder("op", "newton", g, {"abstol": 1e-10, "max_iter": 50, "error_on_fail": True})
+    try:
+        zs = np.asarray(solver(z0)).ravel()
+    except RuntimeError as exc:
+        raise ValueError(f"no operating point found near the nominal one (Newton failed: {exc})") from None
+    if not np.all(np.isfinite(zs)):
+        raise ValueError("no operating point found near the nominal one (Newton gave non-finite values)")
+    return zs
 
 
 def _solve(cfg: Config) -> np.ndarray:
     p = cfg.drive
     settle = 4 * p.steps_per_period * 25
-    prof = balanced(settle)
-    z0 = simulate(cfg, _initial_guess(cfg), disturbance(prof, p), with_signals=False)["eta"][-1]
-    theta_end = 2 * math.pi * p.f_grid * p.h * settle
-    z0 = rotate_currents(z0, -theta_end)
-    z = ca.SX.sym("z", 10)
-    d_nom = ca.DM([p.tau_l, p.V_g, 0.0])
-    g = ca.Function("g", [z], [dq_map_function(cfg)(z, ca.DM.zeros(2), d_nom) - z])
-    solver = ca.rootfinder("op", "newton", g, {"abstol": 1e-10, "max_iter": 50})
-    return np.asarray(solver(z0)).ravel()
+    start = analytic_guess(cfg)
+    start[7] = 0.0  # the settling run starts with the current integrators empty
+    z0 = simulate(cfg, start, disturbance(balanced(settle), p), with_signals=False)["eta"][-1]
+    return dq_fixed_point(cfg, rotate_currents(z0, -p.w_grid * p.h * settle))
 
 
 @lru_cache(maxsize=16)

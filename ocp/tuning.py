@@ -47,6 +47,7 @@ from typing import Any
 import control as ct
 import numpy as np
 
+from .frames import rotation
 from .linearize import DQ_STATES, Linearization, floquet_check, linearize_dq, plant_current_jacobian
 from .params import Config, ControllerParams, DriveParams, TuningTargets
 
@@ -145,11 +146,6 @@ def targets_from_specs(base: TuningTargets, bandwidth: str | None, damping: str 
 
 # ---------------------------------------------------------------- loop models
 
-def _rot(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s], [s, c]])
-
-
 def _current_model(cfg: Config) -> ct.StateSpace:
     """2x2 loop ``P K`` of the dq current PI, states ``[i_d, i_q, xi_d, xi_q]``.
 
@@ -160,7 +156,7 @@ def _current_model(cfg: Config) -> ct.StateSpace:
     """
     p, c = cfg.drive, cfg.controller
     h = p.h
-    rot = _rot(-2 * math.pi * p.f_grid * h)
+    rot = rotation(-p.w_grid * h)
     plant = ct.ss(rot * (1 - h * p.R / p.L), rot * (h / p.L), np.eye(2), np.zeros((2, 2)), h)
     pi = ct.ss(np.eye(2), h * np.eye(2), abs(c.K_Ii) * np.eye(2), abs(c.K_Pi) * np.eye(2), h)
     return ct.series(pi, plant)

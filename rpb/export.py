@@ -28,7 +28,7 @@ from ocp.params import Config
 from ocp.scenarios import Profile, disturbance
 
 from .checkpoint import load_model
-from .imc import RpbModel, state_base, window
+from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, state_base, window
 
 __all__ = ["SHIPPED", "controller_function", "imc_step_function", "run_rpb"]
 
@@ -43,14 +43,13 @@ def _np(t: torch.Tensor) -> np.ndarray:
 def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: ca.SX,
              sig: ca.SX) -> tuple[ca.SX, ca.SX]:
     """``(u (2), x_next (n))`` of M_2 * M_inf at one step, as CasADi expressions."""
-    p = cfg.drive
     with torch.no_grad():
         m = model.ren.matrices()
     pre, D11, post = _np(m.pre), _np(m.D11), _np(m.post)
     n, q = model.ren.n_states, model.ren.n_neurons
     base = state_base(cfg)
-    meas = [eta[1], eta[2], eta[3], d[1], d[2]]
-    scale = [1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g]
+    meas = [eta[1], eta[2], eta[3], d[1], d[2]]  # REN_MEASURED
+    scale = input_scale(cfg, REN_MEASURED).tolist()
     ren_in = ca.vertcat(*[(eta[k] - hat[k]) / base[k] for k in range(10)],
                         *[sig * meas[k] * scale[k] for k in range(5)])
     b = ca.mtimes(ca.DM(pre), ca.vertcat(x, ren_in))
@@ -62,8 +61,8 @@ def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: 
         ws.append(ca.tanh(v))
     out = ca.mtimes(ca.DM(post), ca.vertcat(x, *ws, ren_in))
     y, x_next = out[:2], out[2:2 + n]
-    m_in = [d[1], d[2], eta[1], eta[2], eta[3], d[0]]
-    m_scale = [1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max]
+    m_in = [d[1], d[2], eta[1], eta[2], eta[3], d[0]]  # MLP_INPUTS
+    m_scale = input_scale(cfg, MLP_INPUTS).tolist()
     z = ca.vertcat(*[m_in[k] * m_scale[k] for k in range(6)])
     layers = model.mlp.params()
     for k, (W, bias) in enumerate(layers):

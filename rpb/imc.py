@@ -38,25 +38,46 @@ from ocp.backends import TORCH
 from ocp.closed_loop import torch_rows
 from ocp.loss import stage_terms
 from ocp.params import Config
+from ocp.per_unit import E_F, state_scale
 from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
 
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "state_base", "window", "RpbModel", "Batch", "make_batch", "make_step",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "make_batch", "make_step",
            "Rollout", "rollout"]
 
 N_REN_IN = 15
 N_MLP_IN = 6
 
 
+#: the measured signals the REN sees (times sigma), in order
+REN_MEASURED = ("v_dc", "i_a", "i_b", "v_a", "v_b")
+#: the inputs of the MLP, in order
+MLP_INPUTS = ("v_a", "v_b", "v_dc", "i_a", "i_b", "tau_l")
+
+
 def state_base(cfg: Config) -> np.ndarray:
-    """(10,) per-unit base of ``eta``: w_ref, v_ref, i_max (i_a, i_b, i_dc, i_f), tau_max/K_Iw (xi_w),
-    xi_i_max (xi_d, xi_q), v_ref (e_f)."""
-    p, c = cfg.drive, cfg.controller
-    return np.array([p.w_ref, p.v_ref, p.i_max, p.i_max, p.tau_max / c.K_Iw, p.i_max, c.xi_i_max, c.xi_i_max,
-                     p.v_ref, p.i_max])
+    """(10,) per-unit base of the residual ``p_hat = eta - hat``: :func:`ocp.per_unit.state_scale`
+    with ``e_f`` on ``v_ref``.
+
+    The residual of ``e_f`` is exactly 0 at every step (its update reads ``v_dc`` and ``e_f``
+    only, which the internal model takes from the plant), so its base does not change what rPB
+    computes; it does change the rounding of the training gradients (relative 1e-6), and ``v_ref``
+    is the base the shipped checkpoint was trained with.
+    """
+    base = state_scale(cfg)
+    base[E_F] = cfg.drive.v_ref
+    return base
+
+
+def input_scale(cfg: Config, names: tuple[str, ...]) -> np.ndarray:
+    """(len(names),) reciprocal per-unit bases of measured signals ``names`` (of :data:`REN_MEASURED`,
+    :data:`MLP_INPUTS`): 1/v_ref (v_dc), 1/i_max (i_a, i_b), 1/V_g (v_a, v_b), 1/tau_max (tau_l)."""
+    p = cfg.drive
+    base = {"v_dc": p.v_ref, "i_a": p.i_max, "i_b": p.i_max, "v_a": p.V_g, "v_b": p.V_g, "tau_l": p.tau_max}
+    return np.array([1 / base[k] for k in names])
 
 
 def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
@@ -157,12 +178,10 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     Feature-major rows are contiguous, so the fused loops vectorise over the
     batch. Same equations either way.
     """
-    p = cfg.drive
     col = {"dtype": dtype}
     base = torch.tensor(state_base(cfg), **col)[:, None]
-    s_scale = torch.tensor([1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.V_g, 1 / p.V_g], **col)[:, None]
-    m_scale = torch.tensor([1 / p.V_g, 1 / p.V_g, 1 / p.v_ref, 1 / p.i_max, 1 / p.i_max, 1 / p.tau_max],
-                           **col)[:, None]
+    s_scale = torch.tensor(input_scale(cfg, REN_MEASURED), **col)[:, None]
+    m_scale = torch.tensor(input_scale(cfg, MLP_INPUTS), **col)[:, None]
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
