@@ -135,7 +135,7 @@ CLAIMS: tuple[ClaimDef, ...] = (
              lambda ev: ev.rpb_full["v_dc_min"] >= ev.cfg.drive.v_min),
     ClaimDef("without rPB, v_dc goes below 4800 V in the first fault", ("base_f1",),
              lambda ev: f"base v_dc min {ev.base_f1['v_dc_min']:.1f} V; "
-                        f"{1e3 * ev.base_f1['time_below_v_low']:.0f} ms below 4800 V",
+                        f"{1e3 * ev.base_f1['time_below_v_low']:.0f} ms below {ev.cfg.drive.v_low:.0f} V",
              lambda ev: ev.base_f1["time_below_v_low"] > 0),
     ClaimDef("without rPB, the band is violated for more than 300 ms in the first fault", ("base_f1",),
              lambda ev: f"base longest violation {1e3 * ev.base_f1['longest_violation']:.0f} ms, "

@@ -33,9 +33,9 @@ __all__ = ["metrics_table", "jsonable", "bound_ratios", "write_report", "REPORT_
 REPORT_FILES = ("report.md", "metrics.csv", "metrics.json")
 Trajs = dict[str, dict[str, np.ndarray]]
 
-#: columns of the headline table: metric key, header, scale, unit
+#: columns of the headline table: metric key, header (formatted with the drive section), scale
 HEADLINE = (("v_dc_min", "v_dc min [V]", 1.0), ("time_outside_band", "outside band [ms]", 1e3),
-            ("longest_violation", "longest violation [ms]", 1e3), ("time_below_v_low", "< 4800 V [ms]", 1e3),
+            ("longest_violation", "longest violation [ms]", 1e3), ("time_below_v_low", "< {v_low:.0f} V [ms]", 1e3),
             ("i_g_max", "max abs(i_g) [A]", 1.0), ("time_above_i_max", "> i_max [ms]", 1e3),
             ("time_m_saturated", "m saturated [ms]", 1e3), ("speed_drop_pct", "speed drop [%]", 1.0),
             ("loss_nom", "loss nom", 1.0), ("loss_v", "loss v_dc", 1.0), ("loss_i", "loss i_g", 1.0),
@@ -100,12 +100,12 @@ def _controllers(records: list[dict[str, Any]]) -> list[str]:
     return list(dict.fromkeys(r["controller"] for r in records))
 
 
-def _headline(records: list[dict[str, Any]], scenario: str) -> str:
+def _headline(records: list[dict[str, Any]], scenario: str, cfg: Config) -> str:
     rows = [[r["controller"], *[r["metrics"].get(k, math.nan) * s for k, _, s in HEADLINE]]
             for r in _by(records, scenario=scenario)]
     if not rows:
         return f"Scenario `{scenario}` is not in this run."
-    return _md_table(["controller", *[h for _, h, _ in HEADLINE]], rows)
+    return _md_table(["controller", *[h.format(v_low=cfg.drive.v_low) for _, h, _ in HEADLINE]], rows)
 
 
 def _nan(reduce: Callable[[np.ndarray], Any], x: np.ndarray) -> float:
@@ -250,11 +250,11 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
         md += ["", f"**{len(errors)} runs failed** (no metrics; `afe compare` retries them next time):\n",
                _md_table(["controller", "scenario", "error"],
                          [[r["controller"], r["scenario"], r["error"][:200]] for r in errors])]
-    md += ["", "## Headline: the paper's test profile\n", _headline(records, "test"), "",
+    md += ["", "## Headline: the paper's test profile\n", _headline(records, "test", cfg), "",
            "## First fault of the test profile, every controller and the OCP bound\n",
            f"Steps [0, {test.faults[0].end + FIRST_FAULT_RECOVERY}) of the test profile: the first fault and "
            f"{FIRST_FAULT_RECOVERY * cfg.drive.h * 1e3:.0f} ms of recovery, where the costly controllers run.\n",
-           _headline(records, "test_first"), "", "## Paper claims vs. measured here (Section 4)\n",
+           _headline(records, "test_first", cfg), "", "## Paper claims vs. measured here (Section 4)\n",
            _md_table(["claim (paper Section 4)", "measured here", "verdict"],
                      [[c.claim, c.measured, c.verdict] for c in claims]) if claims else
            "Not measured: the test profile is not in this run.",
