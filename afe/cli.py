@@ -6,6 +6,7 @@ import argparse
 import importlib
 import sys
 
+from ocp.executor import ExecutorError
 from ocp.params import ConfigError
 
 #: modules that define ``register(subparsers)``, in the order of ``afe --help``
@@ -36,7 +37,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ConfigError, FileExistsError, FileNotFoundError, ValueError) as exc:
+    except (ConfigError, ExecutorError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"afe {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

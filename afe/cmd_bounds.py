@@ -5,10 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 from afe.common import add_common, config_from, print_json
 from ocp.bounds import bound_profiles, default_cache, timing_summary
+from ocp.executor import WORKER_TIMEOUT
 from ocp.params import Config
 from ocp.scenarios import Profile, fault_set, parse_profile, test_profile
 
@@ -33,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="local worker processes (default: CPU count)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786 "
                                                           "(workers: dask worker --nthreads 1)")
+    p.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT, metavar="S",
+                   help=f"with --scheduler: seconds to wait while no worker is connected before the faults left "
+                        f"are reported as not run (default {WORKER_TIMEOUT:g})")
     add_common(p, out_default=str(default_cache()))
     p.set_defaults(func=run)
 
@@ -55,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     label, profiles = _profiles(args, cfg)
     out = Path(args.out)
     records = bound_profiles(cfg, profiles, workers=args.workers, scheduler=args.scheduler, cache=out,
-                             force=args.force)
+                             force=args.force, worker_timeout=args.worker_timeout)
     summary = {"set": label, "n": len(records), "failed": sum(not r["success"] for r in records),
                **timing_summary(records)}
     # the summary is derived from the cache entries, so rewriting it loses nothing
@@ -64,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"summary": summary,
                     "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]})
-        return 0
+        return _lost_exit(records)
     print(f"{'fault':>14s} {'status':>24s} {'it':>4s} {'time s':>7s} {'bound':>10s} {'base':>10s} "
           f"{'v_dc min':>9s} {'base min':>9s} {'outside s':>9s}")
     for r in records:
@@ -75,4 +80,14 @@ def run(args: argparse.Namespace) -> int:
               f"{m.get('time_outside_band', float('nan')):9.4f}")
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()))
     print(f"wrote {summary_path}")
+    return _lost_exit(records)
+
+
+def _lost_exit(records: list[dict]) -> int:
+    """1 (naming them) when faults were not run because their workers were lost, else 0."""
+    lost = [r["name"] for r in records if r.get("lost")]
+    if lost:
+        print(f"afe bounds: {len(lost)} faults not run ({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); "
+              "the others are kept; run again to compute them", file=sys.stderr)
+        return 1
     return 0

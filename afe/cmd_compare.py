@@ -15,6 +15,7 @@ from compare.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_optio
 from compare.report import REPORT_FILES, jsonable, write_report
 from compare.scenarios import FAMILIES
 from compare.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
+from ocp.executor import WORKER_TIMEOUT
 from ocp.scenarios import test_profile
 
 
@@ -35,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="worker processes, 1 runs in this process (default: the number of CPUs)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS instead")
+    p.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT, metavar="S",
+                   help=f"with --scheduler: seconds to wait while no worker is connected before the runs left are "
+                        f"reported as not run (default {WORKER_TIMEOUT:g})")
     p.add_argument("--checkpoint", metavar="FILE", type=Path,
                    help="rPB checkpoint (default: the shipped one); short for --option rpb.checkpoint=FILE")
     p.add_argument("--option", metavar="NAME.KEY=VALUE", action="append", default=[],
@@ -59,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
               "(use --force to replace it)", file=sys.stderr)
     resumed = sum(folder.done(t) for t in tasks)
     records = run_suite(cfg, tasks, folder, workers=args.workers, scheduler=args.scheduler,
-                        progress=not args.no_progress, options=options)
+                        progress=not args.no_progress, options=options, worker_timeout=args.worker_timeout)
     trajs: dict[str, dict] = {}
     for t in tasks:
         if t.scenario.name in TRAJ_SCENARIOS:

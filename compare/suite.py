@@ -22,16 +22,16 @@ import importlib
 import json
 import math
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from contextlib import closing
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 from tqdm import tqdm
 
 from ocp.atomic import atomic_write
+from ocp.executor import WORKER_TIMEOUT, Lost, run_tasks
 from ocp.params import Config, config_hash
 from ocp.steady_state import operating_point
 
@@ -189,7 +189,7 @@ def _guarded_task(cfg: Config, task: Task, options: dict[str, Any] | None, runne
 
 
 def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
-                 progress: bool) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
+                 progress: bool, worker_timeout: float) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
     """The OCP bound of each scenario from :func:`ocp.bounds.bound_profiles` (cached, computed when missing).
 
     The metrics are those of the optimal ``u`` replayed on the exact closed loop
@@ -202,8 +202,11 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
     if any(t.scenario.plant for t in tasks):
         raise ValueError("the OCP bound is computed on the model; drop mismatch scenarios from its selection")
     sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers,
-                                 scheduler=scheduler, progress=progress)
+                                 scheduler=scheduler, progress=progress, worker_timeout=worker_timeout)
     for task, sol in zip(tasks, sols):
+        if sol.get("lost"):  # its worker was lost: a failed run, retried next time
+            yield task, _record(task, {}, math.nan, error=sol["status"]), None
+            continue
         # the solver's own figures (status, NLP cost, smoothing gap, ...) next to the replay's metrics
         extra = {k: v for k, v in sol.items() if isinstance(v, (bool, int, float, str)) and k != "trajectory"}
         traj = None
@@ -224,39 +227,21 @@ def _runner_path(task: Task) -> str | None:
 
 
 def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
-                      options: dict[str, dict[str, Any]]
+                      options: dict[str, dict[str, Any]], note: Callable[[str], None], worker_timeout: float
                       ) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
-    """Results of :func:`_guarded_task` in completion order: in process, in a process pool or on Dask."""
-    if scheduler:
-        from distributed import Client, as_completed
-
-        with Client(scheduler) as client:
-            futures = [client.submit(_guarded_task, cfg, t, options.get(t.controller), _runner_path(t), pure=False)
-                       for t in tasks]
-            for fut in as_completed(futures):
-                yield fut.result()
-        return
-    if workers <= 1:
-        for t in tasks:
-            yield _guarded_task(cfg, t, options.get(t.controller), _runner_path(t))
-        return
-    # spawn, not fork: the workers load torch and OpenMP runtimes that do not survive a fork
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        pending: set[Future] = {pool.submit(_guarded_task, cfg, t, options.get(t.controller), _runner_path(t))
-                                for t in tasks}
-        try:
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in finished:
-                    yield fut.result()
-        finally:
-            for fut in pending:
-                fut.cancel()
+    """Results of :func:`_guarded_task` in completion order (:func:`ocp.executor.run_tasks`); a task whose
+    worker was lost gives a record with ``error``."""
+    args = [(cfg, t, options.get(t.controller), _runner_path(t)) for t in tasks]
+    with closing(run_tasks(_guarded_task, args, workers=workers, scheduler=scheduler, note=note,
+                           worker_timeout=worker_timeout)) as results:
+        for i, result in results:
+            yield (_record(tasks[i], {}, math.nan, error=result.reason), None) if isinstance(result, Lost) else result
 
 
 def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers: int = 1,
               scheduler: str | None = None, progress: bool = True,
-              options: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
+              options: dict[str, dict[str, Any]] | None = None,
+              worker_timeout: float = WORKER_TIMEOUT) -> list[dict[str, Any]]:
     """Run every task not already in ``folder`` and return the records of all, in task order.
 
     Each result is written as it completes, so a stopped suite keeps its
@@ -265,8 +250,9 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     controllers; the OCP bounds use the same through :mod:`ocp.bounds`.
     ``options[controller]`` are keyword arguments of that controller's runner;
     they must be part of the folder's key (see :func:`run_key`). A run that
-    raises gives a record with ``error`` and no metrics; it is not stored, so
-    the next call retries it.
+    raises, or whose worker was lost (a dead worker process, Dask's
+    ``KilledWorker``, no Dask worker for ``worker_timeout`` s), gives a record
+    with ``error`` and no metrics; it is not stored, so the next call retries it.
     """
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
@@ -277,16 +263,18 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     by_stem = {t.stem: t for t in todo}
     failed: dict[str, dict[str, Any]] = {}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
-        for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}):
-            task = by_stem[f"{record['controller']}__{record['scenario']}"]
+        def keep(task: Task, record: dict[str, Any], traj: dict[str, np.ndarray] | None) -> None:
             if "error" in record:
                 failed[task.stem] = record
                 bar.write(f"{task.stem}: {record['error']}")
             else:
                 folder.write(task, record, traj)
             bar.update()
+
+        for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}, bar.write,
+                                              worker_timeout):
+            keep(by_stem[f"{record['controller']}__{record['scenario']}"], record, traj)
         for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == ocp], workers,
-                                               scheduler, progress):
-            folder.write(task, record, traj)
-            bar.update()
+                                               scheduler, progress, worker_timeout):
+            keep(task, record, traj)
     return [failed[t.stem] if t.stem in failed else folder.read(t) for t in tasks]

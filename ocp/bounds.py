@@ -15,21 +15,20 @@ worker process builds each NLP once and solves one fault at a time.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import hashlib
 import json
-import multiprocessing
 import os
 import traceback
-from contextlib import contextmanager
+from contextlib import closing
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from .atomic import atomic_write
 from .closed_loop import simulate
+from .executor import WORKER_TIMEOUT, Lost, run_tasks
 from .metrics import trajectory_metrics
 from .nlp import build_nlp, exact_cost
 from .params import Config
@@ -187,6 +186,12 @@ def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -
     return record
 
 
+def _lost_record(cfg: Config, profile: Profile, lost: Lost) -> dict[str, Any]:
+    """The record of a fault that was not solved (not cached)."""
+    return {"name": profile.name, "key": bound_key(cfg, profile), "fault": _profile_dict(profile),
+            "status": lost.reason, "success": False, "lost": True, "trajectory": None}
+
+
 def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None:
     json_path, _ = _paths(cache, profile.name, bound_key(cfg, profile))
     try:
@@ -198,42 +203,20 @@ def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None
     return record
 
 
-@contextmanager
-def _executor(workers: int, scheduler: Any) -> Iterator[cf.Executor]:
-    """A ``concurrent.futures`` executor: Dask (address or Client) or local worker processes."""
-    if scheduler is not None:
-        from distributed import Client
-
-        client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
-        try:
-            with client.get_executor(pure=False) as ex:
-                yield ex
-        finally:
-            if client is not scheduler:
-                client.close()
-    else:
-        # spawn: a fresh interpreter per worker, safe next to the threads of tqdm or a Dask client
-        with cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as ex:
-            yield ex
-
-
-def _completed(cfg: Config, profiles: list[Profile], todo: list[int], workers: int,
-               scheduler: Any) -> Iterator[tuple[int, tuple[dict[str, Any], dict[str, np.ndarray]]]]:
-    """``(index, solve_bound(...))`` as each fault finishes; one local worker solves in this process."""
-    if not todo:
-        return
-    if scheduler is None and workers == 1:
-        for i in todo:
-            yield i, solve_bound(cfg, profiles[i])
-        return
-    with _executor(workers, scheduler) as ex:
-        futures = {ex.submit(solve_bound, cfg, profiles[i]): i for i in todo}
-        for fut in cf.as_completed(futures):
-            yield futures[fut], fut.result()
+def _completed(cfg: Config, profiles: list[Profile], todo: list[int], workers: int, scheduler: Any,
+               note: Callable[[str], None], worker_timeout: float
+               ) -> Iterator[tuple[int, tuple[dict[str, Any], dict[str, np.ndarray]] | Lost]]:
+    """``(index, solve_bound(...))`` as each fault finishes (:func:`ocp.executor.run_tasks`), or
+    ``(index, Lost)`` for a fault whose worker was lost."""
+    with closing(run_tasks(solve_bound, [(cfg, profiles[i]) for i in todo], workers=workers, scheduler=scheduler,
+                           note=note, worker_timeout=worker_timeout)) as results:
+        for j, result in results:
+            yield todo[j], result
 
 
 def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None = None, scheduler: Any = None,
-                   cache: str | Path | None = None, progress: bool = True, force: bool = False) -> list[dict]:
+                   cache: str | Path | None = None, progress: bool = True, force: bool = False,
+                   worker_timeout: float = WORKER_TIMEOUT) -> list[dict]:
     """OCP bounds of a list of faults, in parallel, cached.
 
     Parameters
@@ -248,6 +231,7 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
         :func:`bound_key`, so one folder serves any number of configurations
     progress : show a tqdm progress bar (stderr)
     force : recompute entries already in the cache
+    worker_timeout : s a Dask run waits with no worker connected before the rest is not run
 
     Returns
     -------
@@ -268,7 +252,10 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
       None for an ``error`` record.
 
     Failed solves are records with ``success`` False, never exceptions; they are
-    cached like the others (``force=True`` retries them).
+    cached like the others (``force=True`` retries them). A fault whose worker was lost (a dead
+    worker process, Dask's ``KilledWorker``, no Dask worker for ``worker_timeout`` s) gets a record
+    with ``status`` ``"not run: ..."`` or ``"KilledWorker: ..."``, ``success`` False, ``lost`` True,
+    no trajectory, and is not cached: the next call computes it. Ctrl-C stops the workers; what finished is cached.
     """
     cache = Path(cache) if cache is not None else default_cache()
     workers = (os.cpu_count() or 1) if workers is None else workers
@@ -280,8 +267,11 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
 
     with tqdm(total=len(profiles), initial=len(profiles) - len(todo), desc="bounds", unit="fault",
               disable=not progress) as bar:
-        for i, (record, arrays) in _completed(cfg, profiles, todo, min(workers, max(len(todo), 1)), scheduler):
-            results[i] = _store(cache, record, arrays)  # as each finishes: a killed run keeps what is done
+        for i, result in _completed(cfg, profiles, todo, workers, scheduler, bar.write, worker_timeout):
+            if isinstance(result, Lost):
+                record = results[i] = _lost_record(cfg, profiles[i], result)
+            else:  # stored as each finishes: a killed run keeps what is done
+                record = results[i] = _store(cache, *result)
             bar.update(1)
             if not record["success"]:
                 bar.write(f"{record['name']}: {record['status']}")

@@ -93,6 +93,7 @@ import numpy as np
 
 from .backends import CASADI, NUMPY, Ops
 from .closed_loop import SIGNALS, simulate, step
+from .executor import interrupt_guard
 from .loss import stage_loss
 from .params import Config
 from .per_unit import state_scale
@@ -200,7 +201,8 @@ class _Solver:
         if lam_x0 is not None:
             args.update(lam_x0=lam_x0, lam_g0=lam_g0)
         t0 = time.perf_counter()
-        sol = self.solver(**args)
+        with interrupt_guard():  # Ipopt turns Ctrl-C into NonIpopt_Exception_Thrown: never a result
+            sol = self.solver(**args)
         return sol, self.solver.stats(), time.perf_counter() - t0
 
 
