@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from pathlib import Path
 
 from afe.common import add_common, config_from, print_json
+from ocp.atomic import atomic_write
 from ocp.bounds import bound_profiles, default_cache, timing_summary
 from ocp.executor import WORKER_TIMEOUT
+from ocp.jsonio import dumps
 from ocp.params import Config
 from ocp.scenarios import Profile, fault_set, parse_profile, test_profile
 
@@ -65,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
                **timing_summary(records)}
     # the summary is derived from the cache entries, so rewriting it loses nothing
     summary_path = out / f"summary_{label}.json"
-    summary_path.write_text(json.dumps({"summary": summary, "records": records}, indent=1))
+    atomic_write(summary_path, lambda tmp: tmp.write_text(dumps({"summary": summary, "records": records}, indent=1)))
     if args.json:
         print_json({"summary": summary,
                     "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]})

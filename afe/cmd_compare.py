@@ -12,7 +12,7 @@ from pathlib import Path
 from afe.common import add_common, config_from, print_json
 from compare import controllers as registry
 from compare.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
-from compare.report import REPORT_FILES, jsonable, write_report
+from compare.report import REPORT_FILES, write_report
 from compare.scenarios import FAMILIES
 from compare.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
 from ocp.executor import WORKER_TIMEOUT
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     target.mkdir(parents=True, exist_ok=True)
     paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
     if args.json:
-        print_json({"meta": meta, "records": jsonable(records), "files": [str(p) for p in paths]})
+        print_json({"meta": meta, "records": records, "files": [str(p) for p in paths]})
     else:
         print((target / "report.md").read_text().split("## First fault")[0])
         print(f"wrote {len(paths)} files under {target} in {time.perf_counter() - t0:.0f} s")

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ocp.atomic import atomic_write
+from ocp.jsonio import dumps
 from ocp.params import Config, load_config
 
 __all__ = ["add_common", "config_from", "print_json", "refuse_overwrite", "save_npz"]
@@ -28,20 +28,9 @@ def config_from(args: argparse.Namespace) -> Config:
     return load_config(args.config)
 
 
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def print_json(data: Any) -> None:
-    print(json.dumps(_jsonable(data), indent=2))
+    """Strict JSON on stdout (NaN and infinities as null)."""
+    print(dumps(data, indent=2))
 
 
 def refuse_overwrite(paths: list[Path], force: bool) -> None:

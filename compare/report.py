@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import math
 from pathlib import Path
 from typing import Any, Callable
@@ -19,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ocp.atomic import atomic_write
+from ocp.jsonio import dumps
 from ocp.params import Config
 from ocp.scenarios import Profile
 
@@ -28,7 +28,7 @@ from . import figures
 from .claims import Claim
 from .scenarios import FIRST_FAULT_RECOVERY
 
-__all__ = ["metrics_table", "jsonable", "bound_ratios", "write_report", "REPORT_FILES"]
+__all__ = ["metrics_table", "bound_ratios", "write_report", "REPORT_FILES"]
 
 REPORT_FILES = ("report.md", "metrics.csv", "metrics.json")
 Trajs = dict[str, dict[str, np.ndarray]]
@@ -66,19 +66,16 @@ def metrics_table(records: list[dict[str, Any]]) -> tuple[list[str], list[list[A
     """Header and rows of ``metrics.csv``: one row per (controller, scenario), every metric a column."""
     cols = _columns(records)
     bound_cols = list(dict.fromkeys(k for rec in records for k in rec.get("bound", {})))
-    header = ["controller", "scenario", "family", "wall_s", *cols, *[f"bound_{k}" for k in bound_cols]]
+    errors = any("error" in rec for rec in records)  # a failed run: its error, and no metrics
+    header = ["controller", "scenario", "family", "wall_s", *cols, *[f"bound_{k}" for k in bound_cols],
+              *(["error"] if errors else [])]
     rows = []
     for rec in records:
         b = rec.get("bound", {})
         rows.append([rec["controller"], rec["scenario"], rec["family"], rec["wall_s"],
-                     *[rec["metrics"].get(c, math.nan) for c in cols], *[b.get(k, "") for k in bound_cols]])
+                     *[rec["metrics"].get(c, math.nan) for c in cols], *[b.get(k, "") for k in bound_cols],
+                     *([rec.get("error", "")] if errors else [])])
     return header, rows
-
-
-def jsonable(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """The records with NaN metrics as None, so that the JSON is standard."""
-    return [{**r, "metrics": {k: (v if math.isfinite(v) else None) for k, v in r["metrics"].items()}}
-            for r in records]
 
 
 def _write_text(path: Path, text: str) -> Path:
@@ -101,7 +98,8 @@ def _controllers(records: list[dict[str, Any]]) -> list[str]:
 
 
 def _headline(records: list[dict[str, Any]], scenario: str, cfg: Config) -> str:
-    rows = [[r["controller"], *[r["metrics"].get(k, math.nan) * s for k, _, s in HEADLINE]]
+    rows = [[r["controller"], *(["failed"] + ["-"] * (len(HEADLINE) - 1) if "error" in r else
+                                [r["metrics"].get(k, math.nan) * s for k, _, s in HEADLINE])]
             for r in _by(records, scenario=scenario)]
     if not rows:
         return f"Scenario `{scenario}` is not in this run."
@@ -122,12 +120,13 @@ def _family_summary(records: list[dict[str, Any]]) -> str:
                 continue
             m = {k: np.array([r["metrics"].get(k, math.nan) for r in rs], dtype=float)
                  for k in ("cost", "v_dc_min", "longest_violation", "time_above_i_max", "residual_v_dc")}
-            rows.append([fam, c, len(rs), _nan(np.nanmean, m["cost"]), _nan(np.nanmedian, m["cost"]),
+            rows.append([fam, c, len(rs), sum("error" in r for r in rs), _nan(np.nanmean, m["cost"]),
+                         _nan(np.nanmedian, m["cost"]),
                          _nan(np.nanmax, m["cost"]), _nan(np.nanmin, m["v_dc_min"]),
                          1e3 * _nan(np.nanmax, m["longest_violation"]),
                          int(np.sum(m["longest_violation"] > 0.3)), 1e3 * _nan(np.nanmax, m["time_above_i_max"]),
                          _nan(np.nanmax, m["residual_v_dc"])])
-    return _md_table(["family", "controller", "n", "cost mean", "cost median", "cost max", "v_dc min [V]",
+    return _md_table(["family", "controller", "n", "failed", "cost mean", "cost median", "cost max", "v_dc min [V]",
                       "longest violation max [ms]", "runs > 300 ms", "> i_max max [ms]",
                       "residual v_dc at T max [V]"], rows)
 
@@ -199,8 +198,12 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
     if len(trajs.get("test_first", {})) > 1:
         figs.append(("every controller and the OCP bound, first fault of the test profile",
                      figures.fig_bound_traces(trajs["test_first"], cfg, figdir / "bound_traces.png")))
-    held = {c: np.array([r["metrics"].get("cost", math.nan) for r in _by(records, family="heldout", controller=c)])
-            for c in _controllers(records)}
+    held = {}
+    for c in _controllers(records):
+        rs = _by(records, family="heldout", controller=c)
+        failed = sum("error" in r for r in rs)
+        held[f"{c} ({failed} failed)" if failed else c] = np.array([r["metrics"].get("cost", math.nan) for r in rs
+                                                                    if "error" not in r])
     held = {c: v for c, v in held.items() if len(v)}
     if held:
         figs.append(("cost over the held-out faults per controller",
@@ -295,7 +298,7 @@ def write_report(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Co
     claims = claim_table.check(claim_table.gather(records, trajs.get("test", {}), cfg, test))
     return [*(p for _, p in figs),
             _write_text(out / "metrics.csv", _csv_text(records)),
-            _write_text(out / "metrics.json", json.dumps({"meta": meta, "records": jsonable(records),
+            _write_text(out / "metrics.json", dumps({"meta": meta, "records": records,
                                                           "claims": [dataclasses.asdict(c) for c in claims]},
                                                          indent=1)),
             _write_text(out / "report.md", _markdown(records, claims, figs, cfg, test, meta, out))]

@@ -32,6 +32,7 @@ from tqdm import tqdm
 
 from ocp.atomic import atomic_write
 from ocp.executor import WORKER_TIMEOUT, Lost, run_tasks
+from ocp.jsonio import dumps
 from ocp.params import Config, config_hash
 from ocp.steady_state import operating_point
 
@@ -90,15 +91,6 @@ def run_key(cfg: Config, options: dict[str, dict[str, Any]] | None = None) -> st
     return h.hexdigest()[:16]
 
 
-def _finite(x: Any) -> Any:
-    """NaN and infinities as None, so that the JSON is standard."""
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    return x
-
-
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     with open(path, "wb") as fh:  # a file object, or numpy appends ".npz" to the temporary name
         np.savez_compressed(fh, **arrays)
@@ -125,7 +117,7 @@ class RunFolder:
         self.path.mkdir(parents=True, exist_ok=True)
         if traj is not None:
             atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
-        atomic_write(self.json_path(task), lambda p: p.write_text(json.dumps(_finite(record), indent=1)))
+        atomic_write(self.json_path(task), lambda p: p.write_text(dumps(record, indent=1)))
 
     def read(self, task: Task) -> dict[str, Any]:
         rec = json.loads(self.json_path(task).read_text())

@@ -29,6 +29,7 @@ import numpy as np
 from .atomic import atomic_write
 from .closed_loop import simulate
 from .executor import WORKER_TIMEOUT, Lost, run_tasks
+from .jsonio import dumps
 from .metrics import trajectory_metrics
 from .nlp import build_nlp, exact_cost
 from .params import Config
@@ -182,7 +183,7 @@ def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -
         record = {**record, "trajectory": str(npz_path.resolve())}
     else:
         record = {**record, "trajectory": None}
-    atomic_write(json_path, lambda tmp: tmp.write_text(json.dumps(record, indent=1)))
+    atomic_write(json_path, lambda tmp: tmp.write_text(dumps(record, indent=1)))
     return record
 
 

@@ -13,12 +13,12 @@ import casadi as ca
 import numpy as np
 
 from .backends import CASADI, Ops
-from .params import Config
+from .params import ENVELOPE, Config
 from .pi_cascade import norm2, pi_cascade
 from .plant import plant_step
 
-__all__ = ["STATES", "SIGNALS", "step", "closed_loop_function", "signals_function",
-           "simulate", "torch_step", "torch_rows", "torch_signals"]
+__all__ = ["STATES", "SIGNALS", "DivergedError", "check_envelope", "step", "closed_loop_function",
+           "signals_function", "simulate", "torch_step", "torch_rows", "torch_signals"]
 
 STATES = ("w", "v_dc", "i_a", "i_b", "xi_w", "i_dc", "xi_d", "xi_q", "e_f", "i_f")
 SIGNALS = ("tau_m", "m_a", "m_b", "mb_a", "mb_b", "m_norm_raw", "i_ref_a", "i_ref_b", "p_ref",
@@ -69,6 +69,49 @@ def _signals_map(cfg: Config, n: int) -> ca.Function:
     return signals_function(cfg).map(n)
 
 
+class DivergedError(ValueError):
+    """A simulated state became non-finite or left the physical envelope (:data:`ocp.params.ENVELOPE`)."""
+
+
+def check_envelope(cfg: Config, eta: np.ndarray, d: np.ndarray | None = None, u: np.ndarray | None = None) -> None:
+    """Raise :class:`DivergedError` naming the first step, the state and the likely cause where
+    ``eta`` (T+1, 10) is non-finite or outside :data:`ocp.params.ENVELOPE`; ``d`` (T, 3) and ``u``
+    (T, 2), when given, name a non-finite input as the cause. It only looks (vectorised, a few
+    operations per step).
+    """
+    p, e = cfg.drive, ENVELOPE
+    eta = np.asarray(eta)
+    v_dc, w = eta[:, 1], eta[:, 0]
+    with np.errstate(over="ignore", invalid="ignore"):
+        i_g = np.hypot(eta[:, 2], eta[:, 3])
+        bad = ~np.isfinite(eta).all(axis=1) | (v_dc < 0.0) | (v_dc > e.v_dc_max * p.v_ref) \
+            | (i_g > e.i_g_max * p.i_max) | (np.abs(w) > e.w_max * p.w_ref)
+    if not bad.any():
+        return
+    k = int(np.argmax(bad))
+    x, v_max, i_max, w_max = eta[k], e.v_dc_max * p.v_ref, e.i_g_max * p.i_max, e.w_max * p.w_ref
+    if not np.isfinite(x).all():
+        j = int(np.argmax(~np.isfinite(x)))
+        state = f"{STATES[j]} = {x[j]}"
+    elif not 0.0 <= x[1] <= v_max:
+        state = f"v_dc = {x[1]:.4g} V (allowed [0, {v_max:.4g}] V)"
+    elif i_g[k] > i_max:
+        state = f"|i_g| = {i_g[k]:.4g} A (allowed <= {i_max:.4g} A)"
+    else:
+        state = f"w = {x[0]:.4g} rad/s (allowed |w| <= {w_max:.4g} rad/s)"
+    cause = "the closed loop is unstable with this configuration (check the [drive] and [controller] values, " \
+            "e.g. with afe tune) or the controller drives it out"
+    for name, arr, what in (("d", d, "the disturbance (load torque or grid voltage) of the profile"),
+                            ("u", u, "the controller's offset u (a checkpoint with non-finite or huge weights?)")):
+        if arr is not None:
+            rows = np.flatnonzero(~np.isfinite(np.asarray(arr)[:k]).all(axis=1))
+            if rows.size:
+                cause = f"{what} is not finite from step {rows[0]}"
+                break
+    raise DivergedError(f"the run diverged at step {k} (t = {k * p.h:.4g} s): {state}, outside the physical "
+                        f"envelope of ocp.params.ENVELOPE; likely cause: {cause}")
+
+
 def simulate(cfg: Config, eta0: np.ndarray, d: np.ndarray, u: np.ndarray | None = None,
              with_signals: bool = True) -> dict[str, np.ndarray]:
     """Simulate the closed loop on the CasADi path (``mapaccum``).
@@ -83,6 +126,9 @@ def simulate(cfg: Config, eta0: np.ndarray, d: np.ndarray, u: np.ndarray | None 
     -------
     dict with ``eta`` (T+1, 10), ``d`` (T, 3), ``u`` (T, 2) and, when asked,
     ``signals`` (T, len(SIGNALS)) evaluated at steps 0..T-1.
+
+    Raises :class:`DivergedError` (:func:`check_envelope`) when the state becomes non-finite or
+    leaves the physical envelope.
     """
     d = np.asarray(d, dtype=float)
     if d.ndim != 2 or d.shape[1] != 3:
@@ -94,6 +140,7 @@ def simulate(cfg: Config, eta0: np.ndarray, d: np.ndarray, u: np.ndarray | None 
     eta0 = np.asarray(eta0, dtype=float).reshape(10)
     traj = np.asarray(_rollout(cfg, n)(eta0, u.T, d.T)).T
     eta = np.vstack([eta0, traj])
+    check_envelope(cfg, eta, d, u)
     out = {"eta": eta, "d": d, "u": u}
     if with_signals:
         out["signals"] = np.asarray(_signals_map(cfg, n)(eta[:-1].T, u.T, d.T)).T

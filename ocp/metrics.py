@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backends import NUMPY
-from .closed_loop import SIGNALS
+from .closed_loop import SIGNALS, check_envelope
 from .loss import stage_terms
 from .params import Config
 
@@ -26,8 +26,10 @@ def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, fl
     """Constraint, speed and cost figures of a trajectory from :func:`ocp.closed_loop.simulate`.
 
     Times are in seconds; ``time_*`` count the states at steps 1..T (``time_below_v_low``: below
-    ``drive.v_low``).
+    ``drive.v_low``). A trajectory that is non-finite or leaves the physical envelope has no
+    metrics: :class:`~ocp.closed_loop.DivergedError`.
     """
+    check_envelope(cfg, traj["eta"], traj.get("d"), traj.get("u"))
     p = cfg.drive
     eta = traj["eta"][1:]
     v_dc, w = eta[:, 1], eta[:, 0]

@@ -23,6 +23,8 @@ from .atomic import atomic_write
 
 __all__ = [
     "ConfigError",
+    "Envelope",
+    "ENVELOPE",
     "DriveParams",
     "ControllerParams",
     "TuningTargets",
@@ -106,6 +108,26 @@ class _Section:
 
 
 @dataclass(frozen=True)
+class Envelope:
+    """Where the drive's states and inputs can physically be, per unit of the ratings.
+
+    A simulated state outside it is a diverged run, never a result
+    (:func:`ocp.closed_loop.check_envelope`); a load or a step outside it is refused when the
+    configuration or the profile is read.
+    """
+
+    v_dc_max: float = 3.0   # v_dc in [0, v_dc_max v_ref]: below 0 the converter's diodes conduct
+    i_g_max: float = 10.0   # |i_g| <= i_g_max i_max
+    w_max: float = 3.0      # |w| <= w_max w_ref
+    load_max: float = 2.0   # |load torque| <= load_max tau_max (drive.load_fraction, load steps of a profile)
+    steps_per_period_min: int = 10  # h <= 1 / (steps_per_period_min f_grid): the step must resolve the grid voltage
+
+
+#: the envelope of every run
+ENVELOPE = Envelope()
+
+
+@dataclass(frozen=True)
 class DriveParams(_Section):
     """The drive of paper eq. (1) and its references and constraints."""
 
@@ -128,6 +150,19 @@ class DriveParams(_Section):
     band: float = _f(0.025, "unit", "half-width of the v_dc band, per unit of v_ref")
     v_low: float = _f(4800.0, "pos", "the paper's deep-sag line of v_dc (metric time_below_v_low, figures), V")
     m_max: float = _f(1.0 / math.sqrt(2.0), "pos", "modulation-vector norm limit")
+
+    def _check(self) -> None:
+        e = ENVELOPE
+        h_max = 1.0 / (e.steps_per_period_min * self.f_grid)
+        if self.h > h_max:
+            raise ConfigError(f"drive.h = {self.h!r} is invalid: must be <= {h_max:g} s = 1/({e.steps_per_period_min} "
+                              f"f_grid): the step must resolve the grid voltage (ocp.params.ENVELOPE)")
+        if self.load_fraction > e.load_max:
+            raise ConfigError(f"drive.load_fraction = {self.load_fraction!r} is invalid: must be in [0, "
+                              f"{e.load_max:g}] (times the rated torque, ocp.params.ENVELOPE)")
+        if self.m_max * self.v_ref <= self.V_g:
+            raise ConfigError(f"drive.v_ref = {self.v_ref!r} is invalid: the converter cannot reach the grid voltage "
+                              f"(m_max v_ref = {self.m_max * self.v_ref:.4g} V must exceed V_g = {self.V_g:.4g} V)")
 
     @property
     def tau_l(self) -> float:
@@ -349,6 +384,11 @@ class Config:
     mpc: MpcParams = field(default_factory=MpcParams)
 
     def __post_init__(self) -> None:
+        p = self.drive
+        p_max, p_load = self.controller.p_max_factor * p.V_g * p.i_max, p.tau_l * p.w_ref
+        if p_max < p_load:
+            raise ConfigError(f"drive.i_max = {p.i_max!r} is invalid: the drive cannot carry its load (power limit "
+                              f"p_max_factor V_g i_max = {p_max:.4g} W < tau_l w_ref = {p_load:.4g} W)")
         if self.train.ren_init == "slow" and self.rpb.gamma > 0:
             raise ConfigError(f"train.ren_init = 'slow' is invalid with rpb.gamma = {self.rpb.gamma}: the slow "
                               "init is defined for the contracting REN only (rpb.gamma = 0)")

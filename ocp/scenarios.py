@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .params import Config, ConfigError, DriveParams
+from .params import ENVELOPE, Config, ConfigError, DriveParams
 
 __all__ = ["Fault", "LoadStep", "Profile", "clarke", "grid_voltage", "disturbance", "test_profile",
            "fault_set", "balanced", "phase_drop", "FAULT_KINDS"]
@@ -76,6 +76,11 @@ class Profile:
             if f.kind not in FAULT_KINDS:
                 raise ConfigError(f"profile {self.name!r}: unknown fault kind {f.kind!r}; "
                                   f"valid: {', '.join(FAULT_KINDS)}")
+        for ld in self.loads:
+            if not abs(ld.fraction) <= ENVELOPE.load_max:  # NaN fails too
+                raise ConfigError(f"profile {self.name!r}: load fraction {ld.fraction} is invalid: must be in "
+                                  f"[-{ENVELOPE.load_max:g}, {ENVELOPE.load_max:g}] (times the rated torque, "
+                                  f"ocp.params.ENVELOPE)")
 
     def fault_mask(self) -> np.ndarray:
         """(T,) bool, True where any fault is active."""

@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 
 from .atomic import atomic_write
-from .closed_loop import closed_loop_function, simulate
+from .closed_loop import DivergedError, check_envelope, closed_loop_function, simulate
 from .frames import rotate_currents
 from .params import Config, config_hash
 from .scenarios import balanced, disturbance
@@ -92,8 +92,16 @@ def _solve(cfg: Config) -> np.ndarray:
     settle = 4 * p.steps_per_period * 25
     start = analytic_guess(cfg)
     start[7] = 0.0  # the settling run starts with the current integrators empty
-    z0 = simulate(cfg, start, disturbance(balanced(settle), p), with_signals=False)["eta"][-1]
-    return dq_fixed_point(cfg, rotate_currents(z0, -p.w_grid * p.h * settle))
+    try:
+        z0 = simulate(cfg, start, disturbance(balanced(settle), p), with_signals=False)["eta"][-1]
+    except DivergedError as exc:
+        raise DivergedError(f"no operating point: settling from the initial guess, {exc}") from None
+    z = dq_fixed_point(cfg, rotate_currents(z0, -p.w_grid * p.h * settle))
+    try:
+        check_envelope(cfg, z[None, :])
+    except DivergedError as exc:
+        raise DivergedError(f"no operating point: the Newton iteration ended at an unphysical state ({exc})") from None
+    return z
 
 
 @lru_cache(maxsize=16)

@@ -145,5 +145,9 @@ def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_
         if tuple(state[k].shape) != tuple(v.shape):
             raise ValueError(f"checkpoint {ckpt.path}: tensor {k} has shape {tuple(state[k].shape)}, "
                              f"the model needs {tuple(v.shape)}")
+    bad = [k for k in expected if not bool(torch.isfinite(state[k]).all())]
+    if bad:
+        raise ValueError(f"checkpoint {ckpt.path}: the tensors {', '.join(bad)} have non-finite values (NaN or "
+                         "infinity); it cannot be used")
     model.load_state_dict({k: state[k].to(torch.float64) for k in expected})
     return model
