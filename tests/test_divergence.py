@@ -11,7 +11,7 @@ from afe.cli import main
 from afe.common import print_json
 from compare.report import _family_summary, _headline
 from compare.scenarios import family
-from compare.suite import Task, _guarded_task
+from compare.suite import Task, _guarded_task, _runner_path
 from ocp.closed_loop import DivergedError, simulate
 from ocp.jsonio import dumps
 from ocp.metrics import trajectory_metrics
@@ -90,10 +90,10 @@ def test_simulate_command_exits_non_zero_on_divergence(tmp_path, capsys):
 def test_suite_shows_a_diverged_run_as_failed():
     bad = Config(drive=DriveParams(C=1e-9))
     sc = family(Config(), "heldout")[0]
-    record, traj = _guarded_task(bad, Task("base", sc), None)
+    record, traj = _guarded_task(bad, Task("base", sc), None, _runner_path(Task("base", sc)))
     assert "error" in record and "DivergedError" in record["error"] and traj is None
     assert record["metrics"] == {}
-    assert "| base | failed |" in _headline([record], sc.name)
+    assert "| base | failed |" in _headline([record], sc.name, Config())
     assert "| heldout | base | 1 | 1 |" in _family_summary([record])
 
 
