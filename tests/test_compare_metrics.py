@@ -123,9 +123,21 @@ def test_slice_gives_window_metrics() -> None:
     assert trajectory_metrics(slice_trajectory(tr, 500, 1000), CFG)["longest_violation"] == pytest.approx(30 * P.h)
 
 
-def test_scenario_metrics_extends_trajectory_metrics() -> None:
+def test_scenario_metrics_of_a_known_fault_residual_and_solver() -> None:
+    """The spectrum of the fault window, the residual after it and the solver failures, each known."""
+    per = P.steps_per_period
     tr = synthetic()
-    tr["step_time"] = np.full(1000, 25e-6)
+    t = np.arange(101, 901) * P.h                    # the states the fault on steps [100, 900) drives
+    tr["eta"][101:901, 2] = 300.0 * np.cos(2 * math.pi * 50 * t) + 20.0 * np.cos(2 * math.pi * 250 * t)
+    tr["eta"][910, 1] += 5.0                          # a 5 V peak after the fault ...
+    tr["eta"][-per:, 1] += 2.0                        # ... and 2 V left in the last grid period
+    tr["solver_success"] = np.arange(1000) % 10 != 0  # one step in ten failed
     m = scenario_metrics(tr, CFG, (100, 900), base=synthetic())
-    assert set(trajectory_metrics(tr, CFG)) <= set(m)
-    assert {"i_a_thd", "i_b_peak_650", "residual_v_dc", "step_time_p95_ratio"} <= set(m)
+    assert m["i_a_peak_50"] == pytest.approx(300.0) and m["i_a_peak_250"] == pytest.approx(20.0)
+    assert m["i_a_peak_150"] == pytest.approx(0.0, abs=1e-9)
+    assert m["i_a_thd"] == pytest.approx(20.0 / 300.0)
+    assert m["residual_v_dc_peak"] == pytest.approx(5.0) and m["residual_v_dc"] == pytest.approx(2.0)
+    assert m["residual_i_g"] == 0.0
+    assert m["solver_fail_frac"] == pytest.approx(0.1)
+    plain = scenario_metrics(synthetic(), CFG, None)  # no fault, no base, no solver: those keys are left out
+    assert not {"i_a_peak_50", "residual_v_dc", "solver_fail_frac"} & set(plain)

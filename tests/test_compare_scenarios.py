@@ -11,11 +11,17 @@ from ocp import scenarios as ocp_scenarios
 CFG = Config()
 
 
-def test_family_sizes_and_unique_names() -> None:
-    sizes = {f: len(family(CFG, f)) for f in FAMILIES}
-    assert sizes == {"test": 1, "test_first": 1, "heldout": CFG.scenarios.n_heldout, "symmetric": 3,
-                     "two_phase": 3, "load": 3, "mismatch": 4}
-    names = [s.name for f in FAMILIES for s in family(CFG, f)]
+def test_families_follow_the_config_and_every_scenario_has_a_fault_inside_it() -> None:
+    small = Config.from_dict({"scenarios": {"n_heldout": 7}})
+    assert [s.profile for s in family(small, "heldout")] == ocp_scenarios.fault_set(small, "heldout")
+    names = []
+    for f in FAMILIES:
+        scenarios = family(small, f)
+        assert scenarios and all(s.family == f for s in scenarios), f
+        for s in scenarios:
+            start, end = s.fault
+            assert 0 < start < end <= s.settled_after < s.profile.steps, s.name
+        names += [s.name for s in scenarios]
     assert len(names) == len(set(names))
 
 

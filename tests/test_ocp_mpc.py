@@ -1,4 +1,4 @@
-"""NMPC (ocp.mpc): the runner contract of afe simulate, timing, and that the oracle helps."""
+"""NMPC (ocp.mpc): causal and oracle under a phase loss, nominal operation, timing."""
 
 import numpy as np
 import pytest
@@ -17,12 +17,24 @@ def mpc_cfg():
     return Config(mpc=MpcParams(horizon=10, max_iter=20))
 
 
-@pytest.mark.parametrize("name", ["mpc", "mpc-oracle"])
-def test_runner_contract(name, mpc_cfg, eta0):
-    traj = get_runner(name)(mpc_cfg, phase_drop(STEPS, 20, 120, 1.0), eta0)
-    assert traj["eta"].shape == (STEPS + 1, 10) and traj["u"].shape == (STEPS, 2)
-    assert traj["signals"].shape[0] == STEPS and traj["step_time"].shape == (STEPS,)
-    assert np.all(traj["step_time"] > 0) and np.all(np.isfinite(traj["eta"]))
+@pytest.fixture(scope="module")
+def phase_loss(mpc_cfg, eta0):
+    """A full phase loss on steps [20, 120): the base controller, the causal and the oracle NMPC."""
+    prof = phase_drop(STEPS, 20, 120, 1.0)
+    return {"base": simulate(mpc_cfg, eta0, disturbance(prof, mpc_cfg.drive)),
+            **{name: get_runner(name)(mpc_cfg, prof, eta0) for name in ("mpc", "mpc-oracle")}}
+
+
+def test_causal_mpc_under_a_fault(mpc_cfg, phase_loss):
+    """The causal NMPC cannot see the fault coming, then keeps v_dc inside the band through it."""
+    causal, oracle = phase_loss["mpc"], phase_loss["mpc-oracle"]
+    # before the onset only the oracle, which is told the future grid voltage, acts
+    assert np.abs(causal["u"][:20]).max() < 1e-3 < np.abs(oracle["u"][:20]).max()
+    m = trajectory_metrics(causal, mpc_cfg)
+    base = trajectory_metrics(phase_loss["base"], mpc_cfg)
+    assert base["v_dc_min"] < mpc_cfg.drive.v_min < m["v_dc_min"]
+    assert m["cost"] < 1e-3 * base["cost"]
+    assert causal["solver_success"].mean() > 0.9
 
 
 @pytest.mark.parametrize("name", ["mpc", "mpc-oracle"])
@@ -36,9 +48,7 @@ def test_no_fault_mpc_is_the_base(name, mpc_cfg, eta0):
     assert np.abs(traj["eta"][:, 1] - base["eta"][:, 1]).max() < 1e-2  # volts
 
 
-def test_oracle_beats_base(mpc_cfg, eta0):
-    prof = phase_drop(STEPS, 20, 120, 1.0)
-    base = trajectory_metrics(simulate(mpc_cfg, eta0, disturbance(prof, mpc_cfg.drive)), mpc_cfg)
-    oracle = trajectory_metrics(get_runner("mpc-oracle")(mpc_cfg, prof, eta0), mpc_cfg)
-    assert oracle["cost"] < 0.1 * base["cost"]
-    assert oracle["v_dc_min"] > base["v_dc_min"]
+def test_oracle_beats_the_causal_mpc_and_the_base(mpc_cfg, phase_loss):
+    base, causal, oracle = (trajectory_metrics(phase_loss[k], mpc_cfg) for k in ("base", "mpc", "mpc-oracle"))
+    assert oracle["cost"] < causal["cost"] < 0.1 * base["cost"]
+    assert oracle["v_dc_min"] > causal["v_dc_min"] > base["v_dc_min"]

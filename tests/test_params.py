@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 
 from afe.cli import main
@@ -90,13 +91,21 @@ def test_cli_reports_config_errors(tmp_path, capsys):
     assert "drive.C = -0.004 is invalid: must be > 0" in err
 
 
-def test_config_changes_the_model(tmp_path):
-    """A value from the file reaches the equations (no hard-coded numbers)."""
+def test_config_file_reaches_the_equations(tmp_path):
+    """A value from the file changes the simulation the CLI runs, and only through its own physics."""
     path = tmp_path / "c.toml"
     path.write_text("[drive]\nC = 8e-3\n")
-    cfg = load_config(path)
-    assert cfg.drive.C == 8e-3
-    assert cfg == dataclasses.replace(Config(), drive=dataclasses.replace(Config().drive, C=8e-3))
+    args = ["simulate", "--profile", "phase_c:100:500:1", "--steps", "600", "--json"]
+    assert main([*args, "--out", str(tmp_path / "paper")]) == 0
+    assert main([*args, "--config", str(path), "--out", str(tmp_path / "big_c")]) == 0
+    stem = "phase_c_1.00_100_500_base.npz"
+    v_paper = np.load(tmp_path / "paper" / stem)["eta"][:, 1]
+    v_big_c = np.load(tmp_path / "big_c" / stem)["eta"][:, 1]
+    # C does not enter the steady state (dv/dt = 0 there) but scales every change of v_dc: from
+    # (nearly) the same state, the first step the fault reaches v_dc moves it half as far
+    assert v_big_c[0] == pytest.approx(v_paper[0], rel=1e-12)
+    assert (v_big_c[102] - v_big_c[101]) == pytest.approx(0.5 * (v_paper[102] - v_paper[101]), rel=1e-2)
+    assert v_big_c.min() > v_paper.min() + 10.0  # a stiffer DC link sags less
 
 
 def test_simulate_cli_writes_and_refuses_overwrite(tmp_path, capsys):

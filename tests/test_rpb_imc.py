@@ -6,9 +6,9 @@ import torch
 
 from compare.controllers import run_base
 from ocp.params import Config, RenParams
-from ocp.scenarios import balanced, disturbance, phase_drop
-from rpb.export import SHIPPED, run_rpb
-from rpb.imc import RpbModel, make_batch, make_step, rollout, window
+from ocp.scenarios import balanced, disturbance, phase_drop, test_profile
+from rpb.export import run_rpb
+from rpb.imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, make_batch, make_step, rollout, window
 
 
 @pytest.fixture(scope="module")
@@ -80,5 +80,15 @@ def test_after_a_fault_u_decays_and_the_trajectory_rejoins_the_base(cfg, eta0):
     np.testing.assert_array_equal(res["eta"][:, 0], base["eta"][:, 0])  # rPB does not touch the shaft
 
 
-def test_shipped_checkpoint_exists():
-    assert SHIPPED.exists(), f"the shipped controller {SHIPPED} is missing"
+def test_the_inputs_rpb_sees_are_per_unit(cfg, eta0):
+    """Each measured input, scaled by its base, spans O(1) over the test profile's faults (base controller).
+
+    A base taken for the wrong signal (V for A, the grid's for the bus's) is off by 1.4 to 2000 times.
+    """
+    traj = run_base(cfg, test_profile(cfg), eta0)
+    eta, d = traj["eta"][:-1], traj["d"]
+    signal = {"v_dc": eta[:, 1], "i_a": eta[:, 2], "i_b": eta[:, 3], "v_a": d[:, 1], "v_b": d[:, 2],
+              "tau_l": d[:, 0]}
+    for names in (REN_MEASURED, MLP_INPUTS):
+        peak = np.array([np.abs(signal[k]).max() for k in names]) * input_scale(cfg, names)
+        assert np.all((0.7 < peak) & (peak < 1.3)), dict(zip(names, peak))

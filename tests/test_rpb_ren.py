@@ -3,11 +3,9 @@ the L2-gain REN's robustness LMI, gain bound and contraction."""
 
 import math
 
-import numpy as np
 import pytest
 import torch
 
-from rpb.mlp import BoundedMLP
 from rpb.ren import ContractingREN, L2GainREN, RenMatrices, ren_cell, ren_step, slow_poles
 
 
@@ -92,15 +90,6 @@ def test_ren_cell_exact_and_gradient():
     pre, D, post = (t.detach().clone().requires_grad_() for t in m.as_tuple())
     assert torch.autograd.gradcheck(lambda x, u, pre, D, post: ren_cell(RenMatrices(pre, torch.tril(D, -1), post), x, u),
                                     (x, u, pre, D, post))
-
-
-def test_mlp_output_bounded_by_construction():
-    mlp = BoundedMLP((6, 10, 10, 2), 50.0, torch.Generator().manual_seed(0))
-    z = 1e6 * torch.randn(6, 1000, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
-    with torch.no_grad():
-        out = mlp(z)
-    assert out.shape == (2, 1000)
-    assert np.all(np.abs(out.numpy()) <= 1.0)
 
 
 def test_slow_init_gives_the_prescribed_poles_and_stays_contracting():

@@ -110,10 +110,17 @@ def test_bad_lr_schedule_is_named():
 
 def test_init_accepts_another_loss_not_another_drive(tiny, tmp_path):
     first = train_mod.train(tiny, tmp_path / "first", epochs=1, compile=False, progress=False)
-    sharper = tiny.replace(loss=dataclasses.replace(tiny.loss, alpha_v=10 * tiny.loss.alpha_v))
+    # another loss and another seed: a run that ignored --init would start from another random draw
+    sharper = tiny.replace(loss=dataclasses.replace(tiny.loss, alpha_v=10 * tiny.loss.alpha_v),
+                           train=dataclasses.replace(tiny.train, seed=1))
     res = train_mod.train(sharper, tmp_path / "sharper", epochs=1, init=first.best_path, compile=False,
                           progress=False)
-    assert res.epochs == 1
+    a, b = load_file(str(first.best_path)), load_file(str(res.best_path))
+    assert a.keys() == b.keys()
+    moved = max(float((a[k] - b[k]).abs().max()) for k in a)
+    # it starts from the checkpoint's weights: one epoch of Adam moves each by at most ~lr per step
+    steps = -(-tiny.scenarios.n_train // tiny.train.batch)
+    assert 0.0 < moved <= 1.5 * steps * tiny.train.lr
     stiffer = tiny.replace(drive=dataclasses.replace(tiny.drive, C=1.1 * tiny.drive.C))
     with pytest.raises(ConfigError, match=r"drive\.C = "):
         train_mod.train(stiffer, tmp_path / "stiffer", epochs=1, init=first.best_path, compile=False,

@@ -70,15 +70,22 @@ def test_loops_have_positive_margins_and_match_the_models(report: dict) -> None:
             assert m["phase_margin_deg"] > 30.0, (loop, kind)
             assert m["gain_margin"] is None or m["gain_margin"] > 2.0, (loop, kind)
         assert report["loops"][loop]["model_pole_mismatch"] < 0.05, loop
-    # the speed pair of the rule: s^2 + (1.6/1.5) zeta w s + w^2/1.5^2 = 0
-    w, z = 0.9968, 1.4
-    roots = np.sort(np.abs(np.roots([1.0, 1.6 / 1.5 * z * w, w * w / 2.25])))
-    speed = np.sort([p["wn_rad_s"] for p in report["loops"]["speed"]["exact_poles"]])
+
+
+
+def test_exact_poles_are_those_of_the_physics(preset: Config, report: dict) -> None:
+    """The exact Jacobians' poles against hand models from the physics and the preset's gains."""
+    p, c = preset.drive, preset.controller
+    # speed: the PI around the inertia, M s^2 + (D + K_Pw) s + K_Iw = 0
+    roots = np.sort(np.abs(np.roots([p.M, p.D + c.K_Pw, c.K_Iw])))
+    speed = np.sort([q["wn_rad_s"] for q in report["loops"]["speed"]["exact_poles"]])
     assert np.allclose(speed, roots, rtol=1e-3)
-    # the current poles straddle the design bandwidth 2 pi 130 rad/s (cross-coupling w_g L splits them)
-    cur = [p["wn_rad_s"] for p in report["loops"]["current"]["exact_poles"]]
-    assert min(cur) < 2 * math.pi * 130 < max(cur)
-    assert math.sqrt(min(cur) * max(cur)) == pytest.approx(2 * math.pi * 130, rel=0.05)
+    # current: the PI around R + L s gives L s^2 + (R + |K_Pi|) s + |K_Ii| = 0, natural frequency
+    # sqrt(|K_Ii| / L); the cross-coupling w_g L splits the pair around it
+    wn = math.sqrt(abs(c.K_Ii) / p.L)
+    cur = [q["wn_rad_s"] for q in report["loops"]["current"]["exact_poles"]]
+    assert min(cur) < wn < max(cur)
+    assert math.sqrt(min(cur) * max(cur)) == pytest.approx(wn, rel=0.05)
 
 
 def test_destabilising_gain_is_named(preset: Config) -> None:
