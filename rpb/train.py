@@ -1,8 +1,8 @@
 """BPTT training of rPB on the paper's fault set (``afe train``).
 
 One epoch is one pass over the training faults in mini-batches of
-``train.batch`` samples (shuffled with a seeded generator; the default batch
-is the whole set, one Adam step per epoch). The learning rate is ``train.lr``
+``train.batch`` samples (shuffled with a seeded generator; the defaults, 100
+of the 300 faults, give three Adam steps per epoch). The learning rate is ``train.lr``
 or, with ``train.lr_schedule = 'cosine'``, decays from it to ``train.lr_min``
 over the Adam steps of the ``train.epochs`` the run was started with
 (:func:`learning_rate`; epochs added by a resume beyond them run at

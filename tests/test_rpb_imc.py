@@ -6,7 +6,8 @@ import torch
 
 from compare.controllers import run_base
 from ocp.params import Config, RenParams
-from ocp.scenarios import balanced, disturbance, phase_drop, test_profile
+from ocp.scenarios import balanced, disturbance, fault_set, phase_drop, test_profile
+from ocp.steady_state import operating_point
 from rpb.export import run_rpb
 from rpb.imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, make_batch, make_step, rollout, window
 
@@ -92,3 +93,28 @@ def test_the_inputs_rpb_sees_are_per_unit(cfg, eta0):
     for names in (REN_MEASURED, MLP_INPUTS):
         peak = np.array([np.abs(signal[k]).max() for k in names]) * input_scale(cfg, names)
         assert np.all((0.7 < peak) & (peak < 1.3)), dict(zip(names, peak))
+
+
+@pytest.mark.slow
+def test_compiled_step_gives_the_eager_loss_and_gradients():
+    """``make_step(compile=True)``, the training path, against the eager step: float32 rounding apart.
+
+    A short horizon (16 steps, 4 calls of ``train.unroll`` = 4 steps) with a fault from step 2, so that
+    the REN sees a residual and every parameter gets a gradient.
+    """
+    cfg = Config.from_dict({"scenarios": {"n_train": 3, "fault_start": 2, "fault_length": 8, "fault_jitter": 4,
+                                          "horizon": 16}})
+    dtype, unroll = torch.float32, cfg.train.unroll
+    model = RpbModel(cfg, seed=0).to(dtype)
+    batch = make_batch(cfg, fault_set(cfg, "train"), operating_point(cfg)).to(dtype)
+    out = {}
+    for compiled in (False, True):
+        model.zero_grad()
+        res = rollout(model, batch, make_step(cfg, compile=compiled, dtype=dtype, unroll=unroll), unroll)
+        res.loss.backward()
+        out[compiled] = (res.loss.detach(), [p.grad.clone() for p in model.parameters()])
+    (l0, g0), (l1, g1) = out[False], out[True]
+    assert torch.isclose(l1, l0, rtol=1e-5, atol=0.0)
+    assert all(g.abs().max() > 0 for g in g0)  # every parameter takes part
+    for a, b in zip(g0, g1):
+        assert torch.allclose(b, a, rtol=1e-4, atol=1e-5 * float(a.abs().max()))

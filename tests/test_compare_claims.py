@@ -1,0 +1,91 @@
+"""Each paper claim of the report holds on evidence made to satisfy it and flips when its input flips."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from compare.claims import CLAIMS, Evidence, check
+from ocp.params import Config
+from ocp import scenarios
+
+CFG = Config()
+P = CFG.drive
+_PEAKS = {f"i_{ax}_peak_{f}": a for ax in "ab" for f, a in ((50, 1000.0), (150, 10.0), (250, 8.0),
+                                                             (550, 2.0), (650, 2.0))}
+
+
+def holding() -> Evidence:
+    """Evidence on which every claim holds (figures near those of the shipped report)."""
+    return Evidence(
+        CFG, scenarios.test_profile(CFG), [],
+        base_f1={"v_dc_min": 4708.0, "time_below_v_low": 0.376, "longest_violation": 0.62,
+                 "time_outside_band": 0.75, "speed_drop_pct": 0.134},
+        base_f2={"v_dc_min": 4822.0, "time_outside_band": 0.131},
+        rpb_f1={"speed_drop_pct": 0.135},
+        rpb_f2={"v_dc_min": 4890.0},
+        rpb_full={"v_dc_min": 4880.0, "i_g_max": 1.02 * P.i_max, "time_above_i_max": 0.05,
+                  "longest_above_i_max": 0.005},
+        between={"residual_v_dc": 0.1, "residual_i_g": 0.1, "residual_v_dc_peak": 40.0},
+        spectrum_base=dict(_PEAKS),
+        spectrum_rpb={**_PEAKS, "i_b_peak_550": 5.0, "i_b_peak_650": 6.0},
+        onset_mg=(P.m_max, 0.6, 0.5, 0.55),
+    )
+
+
+#: (words of the claim, evidence field, key or tuple index, value that breaks it)
+FLIPS = [
+    ("never goes below 0.975 v_ref", "rpb_full", "v_dc_min", P.v_min - 1.0),
+    ("goes below 4800 V", "base_f1", "time_below_v_low", 0.0),
+    ("violated for more than 300 ms", "base_f1", "longest_violation", 0.29),
+    ("mostly keeps v_dc within the band", "base_f2", "time_outside_band", 0.3),
+    ("closer to its nominal value", "rpb_f2", "v_dc_min", 4800.0),
+    ("converge to the same one", "between", "residual_v_dc", 1e-3 * P.v_ref + 0.1),
+    ("converge to the same one", "between", "residual_i_g", 1e-3 * P.i_max + 0.1),
+    ("brief, minor peaks", "rpb_full", "longest_above_i_max", 0.021),
+    ("brief, minor peaks", "rpb_full", "i_g_max", 1.06 * P.i_max),
+    ("150 Hz and 250 Hz harmonics", "spectrum_rpb", "i_a_peak_150", 1.6 * _PEAKS["i_a_peak_150"]),
+    ("150 Hz and 250 Hz harmonics", "spectrum_rpb", "i_b_peak_250", 0.6 * _PEAKS["i_b_peak_250"]),
+    ("peaks appear at 550 Hz and 650 Hz", "spectrum_rpb", "i_b_peak_550", 1.0),
+    ("peaks appear at 550 Hz and 650 Hz", "spectrum_rpb", "i_b_peak_650", 120.0),
+    ("speed drops by at most about 0.1 %", "rpb_f1", "speed_drop_pct", 0.16),
+    ("speed drops by at most about 0.1 %", "rpb_f1", "speed_drop_pct", 0.115),
+    ("reaches its limit with rPB", "onset_mg", 0, 0.99 * P.m_max),
+    ("reaches its limit with rPB", "onset_mg", 1, P.m_max),
+    ("reaches its limit with rPB", "onset_mg", 2, 0.6),
+]
+
+
+def _claim(words: str) -> int:
+    (k,) = [i for i, c in enumerate(CLAIMS) if words in c.claim]
+    return k
+
+
+def _set(ev: Evidence, field: str, key: str | int, value: float) -> Evidence:
+    old = getattr(ev, field)
+    new = tuple(value if i == key else v for i, v in enumerate(old)) if isinstance(old, tuple) \
+        else {**old, key: value}
+    return dataclasses.replace(ev, **{field: new})
+
+
+def test_every_claim_holds_on_the_holding_evidence_and_has_a_flip() -> None:
+    assert [c.verdict for c in check(holding())] == ["holds"] * len(CLAIMS)
+    assert {_claim(words) for words, *_ in FLIPS} == set(range(len(CLAIMS)))
+
+
+@pytest.mark.parametrize("words, field, key, value", FLIPS)
+def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: str | int, value: float) -> None:
+    k = _claim(words)
+    verdicts = [c.verdict for c in check(_set(holding(), field, key, value))]
+    assert verdicts[k] == "does not hold"
+    # the others read other evidence or other figures of it: they still hold
+    assert [v for i, v in enumerate(verdicts) if i != k] == ["holds"] * (len(CLAIMS) - 1)
+
+
+@pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg"])
+def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
+    claims = check(dataclasses.replace(holding(), **{field: None}))
+    for c, d in zip(claims, CLAIMS):
+        assert (c.verdict == "not measured") == (field in d.needs), d.claim
+        assert (c.measured == "-") == (field in d.needs)
