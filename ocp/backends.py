@@ -40,21 +40,17 @@ def _casadi() -> Ops:
 def _torch() -> Ops:
     import torch
 
-    def fmin(a: Any, b: Any) -> Any:
-        if not isinstance(a, torch.Tensor):
-            a, b = b, a
-        if not isinstance(b, torch.Tensor):
-            return torch.clamp(a, max=b)
-        return torch.minimum(a, b)
+    def elementwise(both: Callable[[Any, Any], Any], bound: str) -> Callable[[Any, Any], Any]:
+        """``both(a, b)`` of two tensors; ``torch.clamp(t, **{bound: x})`` of a tensor and a number."""
+        def f(a: Any, b: Any) -> Any:
+            if not isinstance(a, torch.Tensor):
+                a, b = b, a
+            if not isinstance(b, torch.Tensor):
+                return torch.clamp(a, **{bound: b})
+            return both(a, b)
+        return f
 
-    def fmax(a: Any, b: Any) -> Any:
-        if not isinstance(a, torch.Tensor):
-            a, b = b, a
-        if not isinstance(b, torch.Tensor):
-            return torch.clamp(a, min=b)
-        return torch.maximum(a, b)
-
-    return Ops("torch", torch.sqrt, fmin, fmax)
+    return Ops("torch", torch.sqrt, elementwise(torch.minimum, "max"), elementwise(torch.maximum, "min"))
 
 
 CASADI = _casadi()
