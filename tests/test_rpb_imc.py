@@ -6,7 +6,8 @@ import torch
 
 from compare.controllers import run_base
 from ocp.params import Config, RenParams
-from ocp.scenarios import balanced, disturbance, fault_set, phase_drop, test_profile
+from ocp.scenarios import balanced, disturbance, fault_set, phase_drop
+from ocp.scenarios import test_profile as paper_profile
 from ocp.steady_state import operating_point
 from rpb.export import run_rpb
 from rpb.imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, make_batch, make_step, rollout, window
@@ -86,7 +87,7 @@ def test_the_inputs_rpb_sees_are_per_unit(cfg, eta0):
 
     A base taken for the wrong signal (V for A, the grid's for the bus's) is off by 1.4 to 2000 times.
     """
-    traj = run_base(cfg, test_profile(cfg), eta0)
+    traj = run_base(cfg, paper_profile(cfg), eta0)
     eta, d = traj["eta"][:-1], traj["d"]
     signal = {"v_dc": eta[:, 1], "i_a": eta[:, 2], "i_b": eta[:, 3], "v_a": d[:, 1], "v_b": d[:, 2],
               "tau_l": d[:, 0]}
