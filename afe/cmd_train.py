@@ -15,8 +15,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "OUT/last.safetensors (the full training state, for --resume).")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from last.safetensors")
     p.add_argument("--epochs", type=int, metavar="N",
-                   help="total epochs (default train.epochs); with train.lr_schedule = 'cosine' a new run decays "
-                        "the learning rate over N, a resumed one keeps its schedule and runs past it at lr_min")
+                   help="total epochs (default train.epochs; with --resume the epochs the run was started with); "
+                        "with train.lr_schedule = 'cosine' a new run decays the learning rate over N, a resumed one "
+                        "keeps its schedule and runs past it at lr_min")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (fine-tuning) instead of the seeded initialisation")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -25,19 +26,31 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rpb.train import train  # torch is imported only by the commands that need it
+    from rpb import checkpoint  # torch is imported only by the commands that need it
+    from rpb.train import train
 
     cfg = config_from(args)
     out = Path(args.out)
-    existing = [out / "last.safetensors", out / "best.safetensors"]
-    if not args.resume and not args.force:
-        for path in existing:
-            if path.exists():
-                raise FileExistsError(f"{path} exists; use --resume to continue that run, --force to start "
-                                      f"over, or --out to write elsewhere")
-    if args.epochs is not None and not args.resume:
-        cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=args.epochs))
-    res = train(cfg, out, resume=args.resume, epochs=args.epochs, init=args.init, progress=not args.no_progress)
+    last, best = out / "last.safetensors", out / "best.safetensors"
+    epochs = args.epochs
+    if args.resume:
+        if not last.exists():
+            raise FileNotFoundError(f"cannot resume: {last} does not exist (no run there, or it stopped before its "
+                                    f"first checkpoint, written every train.checkpoint_every epochs); start the "
+                                    f"run again without --resume{' and with --force' if best.exists() else ''}")
+        if epochs is None:  # the epochs the run was started with, not the config's default
+            epochs = int(checkpoint.load(last, cfg, ()).meta["info"]["schedule_epochs"])
+    elif not args.force:
+        if last.exists():
+            raise FileExistsError(f"{last} exists; use --resume to continue that run, --force to start over, or "
+                                  f"--out to write elsewhere")
+        if best.exists():
+            raise FileExistsError(f"{best} exists but {last.name} does not: the run there stopped before its first "
+                                  f"checkpoint and cannot be resumed; start it again with --force, or use --out "
+                                  f"to write elsewhere")
+    if epochs is not None and not args.resume:
+        cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=epochs))
+    res = train(cfg, out, resume=args.resume, epochs=epochs, init=args.init, progress=not args.no_progress)
     summary = {"best": str(res.best_path), "last": str(res.last_path), "epochs": res.epochs,
                "best_epoch": res.best_epoch, "best_val": res.best_val, "train_seconds": res.seconds}
     if args.json:

@@ -298,7 +298,8 @@ class TrainParams(_Section):
     lr_min: float = _f(1e-5, "nonneg", "learning rate at the end of the cosine decay")
     batch: int = _f(100, "posint", "samples per gradient step (3 Adam steps per epoch over the 300 faults)")
     seed: int = _f(0, "nonnegint", "")
-    checkpoint_every: int = _f(10, "posint", "epochs between checkpoints")
+    checkpoint_every: int = _f(1, "posint", "epochs between checkpoints of the training state (last.safetensors, "
+                               "for --resume): ~12 ms each against ~4 s per epoch of the defaults")
     n_val: int = _f(20, "posint", "held-out samples used for validation")
     threads: int = _f(1, "posint", "torch intra-op threads")
     unroll: int = _f(4, "posint", "closed-loop steps per compiled call (must divide the horizon, else 1)")

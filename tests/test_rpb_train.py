@@ -125,3 +125,41 @@ def test_init_accepts_another_loss_not_another_drive(tiny, tmp_path):
     with pytest.raises(ConfigError, match=r"drive\.C = "):
         train_mod.train(stiffer, tmp_path / "stiffer", epochs=1, init=first.best_path, compile=False,
                         progress=False)
+
+
+def _toml(path: Path, data: dict) -> Path:
+    lines = []
+    for sec, table in data.items():
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {v}" for k, v in table.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_resume_without_epochs_continues_to_the_original_count(tiny, tmp_path, capsys, monkeypatch):
+    # a run started for 5 epochs (--epochs 5 over a config of 3) and killed after its second
+    real = train_mod.train
+    started = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, epochs=5))
+    real(started, tmp_path / "run", epochs=2, compile=False, progress=False)
+    monkeypatch.setattr(train_mod, "train", lambda *a, **kw: real(*a, **{**kw, "compile": False}))
+    conf = _toml(tmp_path / "tiny.toml", TINY)
+    assert main(["train", "--config", str(conf), "--out", str(tmp_path / "run"), "--resume", "--no-progress",
+                 "--json"]) == 0
+    assert '"epochs": 5' in capsys.readouterr().out
+
+
+def test_run_killed_before_its_first_checkpoint_says_how_to_restart(tmp_path, capsys):
+    conf = _toml(tmp_path / "tiny.toml", TINY)
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "best.safetensors").write_bytes(b"x")  # validated once, then killed before last.safetensors
+    assert main(["train", "--config", str(conf), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "stopped before its first checkpoint" in err and "--force" in err and "--resume" not in err
+    assert main(["train", "--config", str(conf), "--out", str(out), "--resume", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot resume" in err and "last.safetensors does not exist" in err and "--force" in err
+
+
+def test_the_training_state_is_saved_every_epoch_by_default():
+    assert Config().train.checkpoint_every == 1
