@@ -40,7 +40,7 @@ __all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "bound_pr
            "timing_summary"]
 
 #: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
-FORMULATION = 3
+FORMULATION = 4
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
 
@@ -62,65 +62,84 @@ def bound_key(cfg: Config, profile: Profile) -> str:
     return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int, bool]]:
-    """Step ranges ``[lo, hi)`` solved by the NLP, one per fault or group of faults, and whether each
-    carries the cascade states (``plant`` formulation, :func:`ocp.nlp.build_nlp`).
+def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:
+    """Step ranges ``[lo, hi)`` whose ``u`` is solved by one NLP each (``plant`` formulation).
 
     A fault ``[start, end)`` gets ``[start - ocp.lead, end + ocp.recovery)``, clipped to the
     horizon; windows closer than ``ocp.recovery`` to each other, to step 0 or to the horizon's end
-    are merged or extended to them. Outside the windows ``u = 0``. A window that ends before the
-    horizon hands over to the base controller and carries the cascade; so does the last one when
-    more than ``ocp.free_tail`` steps follow its last fault (the open-loop replay of a plant-only
-    optimum drifts after a fault: 1.4 V 500 steps after a 300-step phase loss, 37 V after 800, which
-    the replayed cost then contains; 7 V and a replayed cost of 4e-8 against the base's 2.5 on
-    the test profile's first fault with 760 steps of tail, solved in 17 iterations). The
-    ``closed_loop`` formulation, and a profile without faults, solve the whole horizon as one window.
+    are merged or extended to them. Before the first window ``u = 0`` (the operating point).
+    From there on every step has a window: the stretches between and after the fault windows are
+    cut into near-equal windows of at most ``ocp.recovery`` steps. There is no hand-back to the
+    base controller: the plant-only optimum leaves the cascade's integrators wound up after a deep
+    fault, so that ``u = 0`` from there diverges (v_dc below 0 V within 5000 steps on the test
+    profile), and ``u`` (unrestricted: the OCP is over every ``u``) stays nonzero to the horizon.
+    Each window is solved from the exact replay's state at its start (:func:`_solve_windows`),
+    which keeps the replay on the NLP's trajectory: an open-loop replay of one plant-only window
+    drifts from it a few hundred steps after a fault (7 V 760 steps after the test profile's first
+    fault, 36 kV after 1760). The ``closed_loop`` formulation, and a profile without faults, solve
+    the whole horizon as one window.
     """
     o, steps = cfg.ocp, profile.steps
     if o.formulation != "plant" or not profile.faults:
-        return [(0, steps, False)]
-    out: list[list[int]] = []
+        return [(0, steps)]
+    groups: list[list[int]] = []  # [lo, hi, end of the group's last fault]
     for f in sorted(profile.faults, key=lambda f: f.start):
         lo, hi = max(f.start - o.lead, 0), min(f.end + o.recovery, steps)
         lo = 0 if lo < o.recovery else lo
-        if out and lo - out[-1][1] < o.recovery:
-            out[-1][1], out[-1][2] = max(out[-1][1], hi), max(out[-1][2], f.end)
+        if groups and lo - groups[-1][1] < o.recovery:
+            groups[-1][1], groups[-1][2] = max(groups[-1][1], hi), max(groups[-1][2], f.end)
         else:
-            out.append([lo, hi, f.end])
-    if steps - out[-1][1] < o.recovery:
-        out[-1][1] = steps
-    return [(lo, hi, hi < steps or steps - end > o.free_tail) for lo, hi, end in out]
+            groups.append([lo, hi, f.end])
+    if steps - groups[-1][1] < o.recovery:
+        groups[-1][1] = steps
+    lo, hi, end = groups[-1]
+    if len(groups) == 1 and hi == steps and steps - end <= o.free_tail:
+        return [(lo, steps)]  # one fault (group) with a short tail: one window, no chaining
+    windows: list[tuple[int, int]] = []
+    for k, (lo, _, end) in enumerate(groups):
+        stop = groups[k + 1][0] if k + 1 < len(groups) else steps
+        cut = min(end + o.window, stop)
+        windows.append((lo, cut))
+        n = -(-(stop - cut) // o.window)  # ceil: pieces of at most ocp.window steps
+        edges = [cut + round(i * (stop - cut) / n) for i in range(n + 1)] if n else []
+        windows += list(zip(edges[:-1], edges[1:]))
+    return windows
 
 
-def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray,
-                   windows: list[tuple[int, int, bool]]) -> dict[str, Any]:
-    """Solve each window from the exact replay's state at its start; ``u = 0`` between windows.
+def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[tuple[int, int]],
+                   guess: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+    """Solve each window from the exact replay's state at its start; ``u = 0`` before the first.
 
-    A window that ends before the horizon hands back to the base controller: ``u = 0`` on its last
-    ``ocp.handover`` steps (:meth:`~ocp.nlp.PlantNlp.solve`). Returns the stitched ``u`` (T, 2),
-    ``eta_nlp`` (T+1, 10: the NLP trajectories inside the windows, the exact ``u = 0`` simulation
-    outside), the first unsuccessful Ipopt status (else the last), summed iterations and times.
+    Each NLP runs ``ocp.lead`` steps past its window (clipped to the horizon), so that the state it
+    hands to the next window is not shaped by the end of its horizon; only the window's own steps
+    of ``u`` are kept. ``guess`` (``m`` (T, 2), ``eta`` (T+1, 10), e.g. a controller's run): the
+    initial point of every NLP, sliced; default each window's base rollout.
+
+    Returns the stitched ``u`` (T, 2), ``eta_nlp`` (T+1, 10: the NLP trajectories inside the
+    windows, the exact ``u = 0`` simulation before the first), the first unsuccessful Ipopt status
+    (else the last), summed iterations and times, and per window its range, status and iterations.
     """
     steps = d.shape[0]
     u, eta_nlp = np.zeros((steps, 2)), simulate(cfg, eta0, d, with_signals=False)["eta"]
     status, success, iterations, solve_time, build_time, objective = "", True, 0, 0.0, 0.0, 0.0
-    for lo, hi, cascade in windows:
+    per_window = []
+    for lo, hi in windows:
+        end = min(hi + cfg.ocp.lead, steps) if cfg.ocp.formulation == "plant" else hi
         start = simulate(cfg, eta0, d[:lo], u[:lo], with_signals=False)["eta"][-1] if lo else eta0
-        nlp = build_nlp(cfg, hi - lo, cascade=cascade)
-        # only a plant window ends before the horizon (closed_loop solves one whole window)
-        sol = nlp.solve(start, d[lo:hi], handover=cfg.ocp.handover) if hi < steps else nlp.solve(start, d[lo:hi])
-        u[lo:hi] = sol.u
-        eta_nlp[lo:hi + 1] = sol.eta
-        if hi < steps:  # the base controller from the window's end, as the replay will run
-            eta_nlp[hi:] = simulate(cfg, sol.eta[-1], d[hi:], with_signals=False)["eta"]
+        nlp = build_nlp(cfg, end - lo, cascade=False)
+        kw = {"guess": (guess[0][lo:end], guess[1][lo + 1:end + 1])} if guess is not None else {}
+        sol = nlp.solve(start, d[lo:end], **kw)
+        u[lo:hi] = sol.u[:hi - lo]
+        eta_nlp[lo:hi + 1] = sol.eta[:hi - lo + 1]
         if success:
             status, success = sol.status, sol.success
+        per_window.append({"lo": lo, "hi": hi, "status": sol.status, "iterations": sol.iterations})
         iterations += sol.iterations
         solve_time += sol.solve_time
         build_time += nlp.build_time
         objective += sol.objective
     return {"u": u, "eta_nlp": eta_nlp, "status": status, "success": success, "iterations": iterations,
-            "solve_time": solve_time, "build_time": build_time, "objective": objective}
+            "solve_time": solve_time, "build_time": build_time, "objective": objective, "windows": per_window}
 
 
 def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
@@ -157,7 +176,7 @@ def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str
     nlp_cost = exact_cost(sol["eta_nlp"], cfg)
     record.update(
         status=sol["status"], success=sol["success"], iterations=sol["iterations"], solve_time=sol["solve_time"],
-        build_time=sol["build_time"], formulation=cfg.ocp.formulation, windows=windows,
+        build_time=sol["build_time"], formulation=cfg.ocp.formulation, windows=sol["windows"],
         nlp_objective=sol["objective"], nlp_cost=nlp_cost, replay_cost=metrics["cost"],
         smoothing_gap=metrics["cost"] - nlp_cost, u_max_abs=float(np.abs(sol["u"]).max()),
         replay_max_dv_dc=float(np.abs(replay["eta"][:, 1] - sol["eta_nlp"][:, 1]).max()),

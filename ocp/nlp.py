@@ -39,27 +39,21 @@ So the NLP is over ``m_t`` and the electrical states ``x = [v_dc, i_a, i_b]``::
 with no clamp and no approximation (the plant is bilinear). The optimal ``u`` is
 then ``u_t = m_t - m_b,t`` with ``m_b`` of the controller run along the optimal
 state trajectory (:func:`_controller_along`); replaying it on the closed loop
-reproduces the trajectory (the PI cascade corrects the round-off that an
-open-loop replay of ``m`` would amplify: the DC link with a constant-power load
-is open-loop unstable). ``ocp.u_max`` is not used, ``ocp.smoothing`` only for the
+reproduces the trajectory while the cascade's integrators are off their clamps (the
+PI cascade corrects the round-off that an open-loop replay of ``m`` would amplify:
+the DC link with a constant-power load is open-loop unstable). After a deep fault
+they stay wound up, and the replay leaves the NLP's trajectory exponentially (about
+e-fold per 110 steps on the test profile): :func:`ocp.bounds.fault_windows`. ``ocp.u_max`` is not used, ``ocp.smoothing`` only for the
 cascade states below.
 With ``cascade=True`` the cascade's own states ``c = [i_dc, xi_d, xi_q, e_f, i_f]``
 are carried as variables (clamps smoothed as below; they do not act on the plant),
-so that ``u = m - m_b(c)`` is known inside the NLP: the objective adds
-``u_weight |u_t|^2`` per step (``ocp.u_weight``, ``mpc.u_weight``), and
-:meth:`PlantNlp.solve` can pin ``u = 0`` on the last ``handover`` steps of a
-window so that the base controller takes over without wound-up integrators
-(:func:`ocp.bounds.fault_windows`). Without them the optimum parks ``xi_d`` on
-its clamp after a deep fault and the fixed-``u`` replay of long horizons drifts
-(1000 V on a 1500-step horizon after a 300-step phase loss). They cost Ipopt iterations
+so that ``u = m - m_b(c)`` is known inside the NLP and the objective can add
+``u_weight |u_t|^2`` per step (the NMPC, ``mpc.u_weight``). They cost Ipopt iterations
 (45-200 instead of 17 on the training set's 2000-step faults: the smoothed clamps are
-nearly kinked recursions that Newton's method converges slowly), so
-:func:`ocp.bounds.fault_windows`' last window, which runs to the end of the horizon
-and hands over to no one, is solved with ``cascade=False`` when at most ``ocp.free_tail``
-steps follow its last fault; on the 2000-step faults of the fault sets its replay stays
-within 1.4 V of the NLP (``replay_max_dv_dc``). A plant-only window cannot hand over: the
-cascade states it leaves at its end are wound up, and the base controller from there
-diverges (on the test profile, v_dc below 0 V within the next fault's window).
+nearly kinked recursions that Newton's method converges slowly; 300+ on the full
+10 000-step test profile, 130 000 variables, where 10 min of Ipopt did not converge), so
+the bounds (:mod:`ocp.bounds`) use ``cascade=False`` on windows, each solved from the
+exact replay's state at its start (:func:`ocp.bounds.fault_windows`).
 
 ``formulation = "closed_loop"``: smoothed closed loop in ``u``, with ``|u| <= u_max``
 ----------------------------------------------------------------------------------
@@ -312,27 +306,19 @@ class PlantNlp:
     def _ctrl_scale(self) -> np.ndarray:
         return state_scale(self.cfg)[_CTRL]
 
-    def solve(self, eta0: np.ndarray, d: np.ndarray, handover: int = 0) -> OcpSolution:
-        """Bound from ``eta0`` (10,) under ``d`` (T, 3), starting from the base rollout; failures are in ``status``.
+    def solve(self, eta0: np.ndarray, d: np.ndarray,
+              guess: tuple[np.ndarray, np.ndarray] | None = None) -> OcpSolution:
+        """Bound from ``eta0`` (10,) under ``d`` (T, 3); failures are in ``status``.
 
-        ``handover`` (steps; needs the cascade): ``u = m - m_b`` is constrained to 0 on the last
-        ``handover`` steps (with the cascade's clamps smoothed), so that the base controller can take
-        over after the horizon without a transient from wound-up integrators.
+        ``guess``: the initial point as ``(m (T, 2), eta (T, 10) at steps 1..T)``, e.g. a
+        controller's trajectory (``m`` its signals ``m_a, m_b``); default the base rollout.
         """
         eta0, d = _check_inputs(eta0, d, self.steps)
         base = simulate(self.cfg, eta0, d)
         be = base["eta"]
-        x0 = self.pack(base["signals"][:, _K_M:_K_M + 2], be[1:])
-        solver = self.ipopt
-        if handover:
-            if not self.cascade:
-                raise ValueError("handover needs the cascade states: build the NLP with cascade=True")
-            rows = solver.lbg.size // self.steps
-            lbg, ubg = solver.lbg.reshape(self.steps, rows).copy(), solver.ubg.reshape(self.steps, rows).copy()
-            lbg[-handover:, -2:] = ubg[-handover:, -2:] = 0.0
-            solver = dataclasses.replace(solver, lbg=lbg.ravel(), ubg=ubg.ravel())
-        sol, stats, elapsed = solver.call(x0, self.parameters(eta0, be[:-1, 0], be[:-1, 4],
-                                                              base["signals"][:, _K_TAU], d))
+        m0, e0 = guess if guess is not None else (base["signals"][:, _K_M:_K_M + 2], be[1:])
+        sol, stats, elapsed = self.ipopt.call(self.pack(m0, e0), self.parameters(
+            eta0, be[:-1, 0], be[:-1, 4], base["signals"][:, _K_TAU], d))
         m, x = self.unpack(np.asarray(sol["x"]).ravel())
         plant = np.column_stack([be[1:, 0], x])
         eta, u = _controller_along(self.cfg, self.steps)(eta0, plant.T, m.T, d.T)
@@ -364,7 +350,7 @@ def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool
         eta = [q[0], xs[0], xs[1], xs[2], q[1], cs[0], cs[1], cs[2], cs[3], cs[4]]
         nxt, sig = step(eta, [0.0, 0.0], [q[3], q[4], q[5]], cfg, smooth_ops(cfg.ocp.smoothing))
         g_ctrl = (ca.vertcat(*nxt[5:]) - cn * c_scale) / c_scale
-        g_u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])  # free, except where handover pins u = 0
+        g_u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])
         loss = loss + u_weight * ca.sumsqr(g_u)
         g = ca.vertcat(g_dyn, g_ctrl, g_bar, g_norm, g_u)
         lbg = lbg[:3] + [0.0] * _PC + lbg[3:] + [-_INF, -_INF]

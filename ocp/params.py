@@ -331,15 +331,15 @@ class OcpParams(_Section):
     u_max: float = _f(1.0, "pos", "bound on |u| components")
     formulation: str = _f("plant", "str", "'plant': exact NLP in the modulation m_g, u unrestricted (the paper's "
                           "interconnection); 'closed_loop': smoothed closed loop in u with the u_max box")
-    u_weight: float = _f(1e-6, "nonneg", "'plant' only: weight of |u|^2 (per unit, summed over steps) that picks, "
-                         "among near-equal optima, the one handing back to the base controller (windows with the "
-                         "cascade states; ocp.bounds.fault_windows)")
+    u_weight: float = _f(1e-6, "nonneg", "'plant' only: default weight of |u|^2 (per unit, summed over steps) of an "
+                         "NLP with the cascade states (ocp.nlp.build_nlp; the bounds solve without them)")
     lead: int = _f(400, "nonnegint", "'plant' only: steps before a fault where its window starts (see ocp.bounds)")
-    recovery: int = _f(800, "posint", "'plant' only: steps after a fault where its window ends; u = 0 is "
-                       "imposed on the last 'handover' steps of a window that ends before the horizon")
-    handover: int = _f(40, "posint", "'plant' only: steps at the end of a window with u = 0")
-    free_tail: int = _f(800, "nonnegint", "'plant' only: the last window, when at most this many steps follow its "
-                        "last fault, is solved without the cascade states (fast; see ocp.bounds.fault_windows)")
+    recovery: int = _f(800, "posint", "'plant' only: faults closer than this (steps) share a window, and a window "
+                       "ends at the horizon when it is closer than this (see ocp.bounds.fault_windows)")
+    free_tail: int = _f(800, "nonnegint", "'plant' only: a single fault (group) with at most this many steps after it "
+                        "is solved as one window to the horizon (see ocp.bounds.fault_windows)")
+    window: int = _f(400, "posint", "'plant' only: steps of each window after a fault, each solved from the exact "
+                     "replay's state at its start (see ocp.bounds.fault_windows)")
 
     def _check(self) -> None:
         if self.formulation not in ("plant", "closed_loop"):

@@ -113,21 +113,48 @@ def test_resume_solves_only_missing(cfg, tmp_path, monkeypatch):
 
 
 def test_replay_tracks_nlp_long_after_the_fault(cfg, tmp_path):
-    # before the windows and the u = 0 hand-over, the replay of this fault drifted by 1000 V after it cleared
+    # one plant-only window over this horizon drifts by 1000 V after the fault cleared; chained windows
+    # solved from the replay's state keep the replay on the NLP's trajectory
     prof = phase_drop(1500, 100, 400, 1.0)
     rec, = bound_profiles(cfg, [prof], workers=1, cache=tmp_path, progress=False)
     traj = load_trajectory(rec)
+    assert rec["success"], rec["status"]
+    assert len(rec["windows"]) > 1
     assert np.abs(traj["eta"][:, 1] - traj["eta_nlp"][:, 1]).max() < 2.0  # volts
     assert rec["replay_cost"] == pytest.approx(rec["nlp_cost"], rel=1e-3, abs=1e-9)
-    assert rec["replay_cost"] < rec["base_cost"]
+    assert rec["replay_cost"] < 1e-6 * rec["base_cost"]
 
 
-def test_fault_windows_carry_the_cascade_where_the_replay_needs_it(cfg):
+def test_fault_windows_cover_the_horizon_after_the_first_fault(cfg):
     o = cfg.ocp
-    # a training-set fault: one window to the horizon, at most free_tail steps after the fault: plant only
-    assert bounds.fault_windows(cfg, phase_drop(2000, 300, 1560, 1.0)) == [(0, 2000, False)]
-    # the fault of test_replay_tracks_nlp_long_after_the_fault: 1100 steps of tail need the cascade
-    assert bounds.fault_windows(cfg, phase_drop(1500, 100, 400, 1.0)) == [(0, 1500, True)]
-    # two faults far apart: the first window hands over (cascade), the last one runs to the horizon
-    prof = Profile(6000, (Fault(300, 900, 1.0), Fault(4000, 5600, 0.6)))
-    assert bounds.fault_windows(cfg, prof) == [(0, 900 + o.recovery, True), (4000 - o.lead, 6000, False)]
+    # a training-set fault: at most free_tail steps after it: one window to the horizon
+    assert bounds.fault_windows(cfg, phase_drop(2000, 300, 1560, 1.0)) == [(0, 2000)]
+    # a long tail: the fault's window, then windows of at most ocp.window steps to the horizon
+    w = bounds.fault_windows(cfg, phase_drop(1500, 100, 400, 1.0))
+    assert w[0] == (0, 400 + o.window) and w[-1][1] == 1500
+    # two faults far apart: u = 0 before the first window, then every step is in exactly one window
+    prof = Profile(6000, (Fault(1300, 1900, 1.0), Fault(4000, 5600, 0.6)))
+    w = bounds.fault_windows(cfg, prof)
+    assert w[0][0] == 1300 - o.lead and w[-1][1] == 6000
+    assert all(a[1] == b[0] for a, b in zip(w, w[1:]))
+    assert (4000 - o.lead, 6000) in w  # the last fault's window runs to the horizon (merged tail)
+    assert max(hi - lo for lo, hi in w[1:-1]) <= o.window
+
+
+@pytest.mark.slow
+def test_full_test_profile_bound(cfg, tmp_path):
+    """The paper's whole test profile (two faults, 10 000 steps): the bound holds the band throughout.
+
+    Stated tolerance of the replay against the NLP trajectory: 2 V in v_dc, 2 A in i_g, and the
+    replayed cost equal to the NLP's to 1e-8 (absolute; both are ~1e-9 against the base's 0.75).
+    """
+    from ocp.scenarios import test_profile
+
+    rec, = bound_profiles(cfg, [test_profile(cfg)], workers=1, cache=tmp_path, progress=False)
+    assert rec["success"], rec["status"]
+    assert rec["metrics"]["v_dc_min"] >= cfg.drive.v_min
+    assert rec["replay_cost"] <= 0.0037  # the shipped rPB's cost on this profile
+    traj = load_trajectory(rec)
+    assert np.abs(traj["eta"][:, 1] - traj["eta_nlp"][:, 1]).max() < 2.0
+    assert np.abs(traj["eta"][:, 2:4] - traj["eta_nlp"][:, 2:4]).max() < 2.0
+    assert rec["replay_cost"] == pytest.approx(rec["nlp_cost"], abs=1e-8)
