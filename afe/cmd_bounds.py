@@ -18,7 +18,7 @@ from ocp.scenarios import Profile, fault_set, parse_profile, test_profile
 SETS = ("train", "heldout", "test")
 #: figures of ``--json`` per fault, besides the replayed metrics
 FIELDS = ("name", "status", "success", "iterations", "solve_time", "nlp_cost", "replay_cost", "smoothing_gap",
-          "base_cost", "u_max_abs")
+          "replay_max_dv_dc", "base_cost", "u_max_abs", "retries")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -39,6 +39,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT, metavar="S",
                    help=f"with --scheduler: seconds to wait while no worker is connected before the faults left "
                         f"are reported as not run (default {WORKER_TIMEOUT:g})")
+    p.add_argument("--resume", action="store_true",
+                   help="solve again the faults whose cached solve failed (their retries included); reuse the "
+                        "cached successes")
     add_common(p, out_default=str(default_cache()))
     p.set_defaults(func=run)
 
@@ -61,14 +64,16 @@ def run(args: argparse.Namespace) -> int:
     label, profiles = _profiles(args, cfg)
     out = Path(args.out)
     records = bound_profiles(cfg, profiles, workers=args.workers, scheduler=args.scheduler, cache=out,
-                             force=args.force, worker_timeout=args.worker_timeout)
-    summary = {"set": label, "n": len(records), "failed": sum(not r["success"] for r in records),
-               **timing_summary(records)}
+                             force=args.force, retry_failed=args.resume, worker_timeout=args.worker_timeout)
+    failures = [{"name": r["name"], "status": r["status"], "retries": r.get("retries", [])}
+                for r in records if not r["success"]]
+    summary = {"set": label, "n": len(records), "failed": len(failures),
+               "retried": sum(bool(r.get("retries")) for r in records), **timing_summary(records)}
     # the summary is derived from the cache entries, so rewriting it loses nothing
     summary_path = out / f"summary_{label}.json"
     atomic_write(summary_path, lambda tmp: tmp.write_text(dumps({"summary": summary, "records": records}, indent=1)))
     if args.json:
-        print_json({"summary": summary,
+        print_json({"summary": summary, "failures": failures,
                     "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]})
         return _lost_exit(records)
     print(f"{'fault':>14s} {'status':>24s} {'it':>4s} {'time s':>7s} {'bound':>10s} {'base':>10s} "
@@ -80,6 +85,10 @@ def run(args: argparse.Namespace) -> int:
               f"{m.get('v_dc_min', float('nan')):9.1f} {b.get('v_dc_min', float('nan')):9.1f} "
               f"{m.get('time_outside_band', float('nan')):9.4f}")
     print(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in summary.items()))
+    for f in failures:
+        tried = "; ".join(f"from {r['from']}, {r['max_iter']} iterations: {r['status']}" for r in f["retries"])
+        print(f"failed: {f['name']}: {f['status']}" + (f" (retried {tried})" if tried else "")
+              + "; afe bounds --resume solves it again")
     print(f"wrote {summary_path}")
     return _lost_exit(records)
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import traceback
 from contextlib import closing
@@ -27,20 +28,22 @@ from typing import Any, Callable, Iterator
 import numpy as np
 
 from .atomic import atomic_write
-from .closed_loop import simulate
+from .closed_loop import SIGNALS, simulate
 from .executor import WORKER_TIMEOUT, Lost, run_tasks
 from .jsonio import dumps
 from .metrics import trajectory_metrics
-from .nlp import build_nlp, exact_cost
+from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
 from .steady_state import cache_dir, operating_point
 
-__all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "bound_profiles", "load_trajectory", "default_cache",
+__all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
            "timing_summary"]
 
 #: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
 FORMULATION = 4
+#: the modulation m_g in the signals of a trajectory
+_K_M = SIGNALS.index("m_a")
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
 
@@ -106,18 +109,71 @@ def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:
     return windows
 
 
+#: a failed window is solved again with this many times ``ocp.max_iter`` iterations
+RETRY_ITER_FACTOR = 4
+
+
+def _guess(nlp: PlantNlp | ClosedLoopNlp, traj: dict[str, np.ndarray], lo: int, end: int
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Initial point of an NLP over steps ``[lo, end)`` from a trajectory (``eta``, ``u``, ``signals``)."""
+    if isinstance(nlp, PlantNlp):
+        return traj["signals"][lo:end, _K_M:_K_M + 2], traj["eta"][lo + 1:end + 1]
+    return traj["u"][lo:end], traj["eta"][lo + 1:end + 1]
+
+
+def _iterate(nlp: PlantNlp | ClosedLoopNlp, sol: OcpSolution) -> tuple[np.ndarray, np.ndarray]:
+    """Initial point from the last iterate of a (failed) solve."""
+    if isinstance(nlp, PlantNlp):
+        return nlp.unpack(sol.x)[0], sol.eta[1:]
+    return sol.u, sol.eta[1:]
+
+
+def _solve_window(cfg: Config, start: np.ndarray, d: np.ndarray,
+                  guess: tuple[np.ndarray, np.ndarray] | None) -> tuple[OcpSolution, float, list[dict[str, Any]]]:
+    """One window's NLP, retried when Ipopt fails; ``(solution, build time, retries)``.
+
+    The retries, in order until one succeeds: from the failed solve's last iterate with
+    :data:`RETRY_ITER_FACTOR` times the iterations, then (when the first solve started from
+    ``guess``) from the base rollout with as many. The successful retry is kept, else the
+    attempt of lowest NLP cost. Each retry is listed with its initial point, iterations and status.
+    """
+    steps = d.shape[0]
+    nlp = build_nlp(cfg, steps, cascade=False)
+    build_time = nlp.build_time
+    sol = nlp.solve(start, d, guess=guess)
+    retries: list[dict[str, Any]] = []
+    if sol.success:
+        return sol, build_time, retries
+    more = build_nlp(cfg, steps, cascade=False, max_iter=RETRY_ITER_FACTOR * cfg.ocp.max_iter)
+    build_time += more.build_time
+    rungs = [("the last iterate", _iterate(nlp, sol))] + ([("the base rollout", None)] if guess is not None else [])
+    best = sol
+    for origin, point in rungs:
+        attempt = more.solve(start, d, guess=point)
+        retries.append({"from": origin, "max_iter": RETRY_ITER_FACTOR * cfg.ocp.max_iter, "status": attempt.status,
+                        "iterations": attempt.iterations, "solve_time": attempt.solve_time,
+                        "previous_status": sol.status})
+        if attempt.success or attempt.cost < best.cost:
+            best = attempt
+        if attempt.success:
+            break
+    return best, build_time, retries
+
+
 def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[tuple[int, int]],
-                   guess: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+                   guess: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Solve each window from the exact replay's state at its start; ``u = 0`` before the first.
 
-    Each NLP runs ``ocp.lead`` steps past its window (clipped to the horizon), so that the state it
-    hands to the next window is not shaped by the end of its horizon; only the window's own steps
-    of ``u`` are kept. ``guess`` (``m`` (T, 2), ``eta`` (T+1, 10), e.g. a controller's run): the
-    initial point of every NLP, sliced; default each window's base rollout.
+    Each ``plant`` NLP runs ``ocp.lead`` steps past its window (clipped to the horizon), so that the
+    state it hands to the next window is not shaped by the end of its horizon; only the window's
+    own steps of ``u`` are kept. ``guess`` (a trajectory dict ``eta`` (T+1, 10), ``u`` (T, 2),
+    ``signals`` (T, n), e.g. a controller's run): the initial point of every NLP, sliced; default
+    each window's base rollout. A failed window is retried (:func:`_solve_window`).
 
     Returns the stitched ``u`` (T, 2), ``eta_nlp`` (T+1, 10: the NLP trajectories inside the
     windows, the exact ``u = 0`` simulation before the first), the first unsuccessful Ipopt status
-    (else the last), summed iterations and times, and per window its range, status and iterations.
+    (else the last), summed iterations and times, and per window its range, status, iterations and
+    retries.
     """
     steps = d.shape[0]
     u, eta_nlp = np.zeros((steps, 2)), simulate(cfg, eta0, d, with_signals=False)["eta"]
@@ -126,28 +182,33 @@ def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[t
     for lo, hi in windows:
         end = min(hi + cfg.ocp.lead, steps) if cfg.ocp.formulation == "plant" else hi
         start = simulate(cfg, eta0, d[:lo], u[:lo], with_signals=False)["eta"][-1] if lo else eta0
-        nlp = build_nlp(cfg, end - lo, cascade=False)
-        kw = {"guess": (guess[0][lo:end], guess[1][lo + 1:end + 1])} if guess is not None else {}
-        sol = nlp.solve(start, d[lo:end], **kw)
+        point = None
+        if guess is not None:
+            point = _guess(build_nlp(cfg, end - lo, cascade=False), guess, lo, end)
+        sol, built, retries = _solve_window(cfg, start, d[lo:end], point)
         u[lo:hi] = sol.u[:hi - lo]
         eta_nlp[lo:hi + 1] = sol.eta[:hi - lo + 1]
         if success:
             status, success = sol.status, sol.success
-        per_window.append({"lo": lo, "hi": hi, "status": sol.status, "iterations": sol.iterations})
-        iterations += sol.iterations
-        solve_time += sol.solve_time
-        build_time += nlp.build_time
+        per_window.append({"lo": lo, "hi": hi, "status": sol.status, "iterations": sol.iterations,
+                           "retries": retries})
+        iterations += sol.iterations + sum(r["iterations"] for r in retries)
+        solve_time += sol.solve_time + sum(r["solve_time"] for r in retries)
+        build_time += built
         objective += sol.objective
     return {"u": u, "eta_nlp": eta_nlp, "status": status, "success": success, "iterations": iterations,
             "solve_time": solve_time, "build_time": build_time, "objective": objective, "windows": per_window}
 
 
-def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+def solve_bound(cfg: Config, profile: Profile, guess: dict[str, np.ndarray] | None = None,
+                start: str = "base rollout") -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """Solve and replay the bound of one fault (what a worker runs).
 
-    The NLP is solved on the windows of :func:`fault_windows` (``u = 0`` outside them) and the
+    The NLP is solved on the windows of :func:`fault_windows` (``u = 0`` before the first) and the
     stitched ``u`` is replayed on the exact model over the whole horizon: ``replay_cost`` is the
-    honest cost of that ``u``, whatever the NLP's own trajectory.
+    honest cost of that ``u``, whatever the NLP's own trajectory. ``guess``: a trajectory (``eta``,
+    ``u``, ``signals`` of :func:`~ocp.closed_loop.simulate`, e.g. a controller's run on this profile)
+    to start every window's NLP from, named ``start`` in the record; default the base rollout.
 
     Returns
     -------
@@ -159,12 +220,13 @@ def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str
     the replay of its last iterate; a Python error gives ``status = 'error: ...'``
     and no arrays.
     """
-    record: dict[str, Any] = {"name": profile.name, "key": bound_key(cfg, profile), "fault": _profile_dict(profile)}
+    record: dict[str, Any] = {"name": profile.name, "key": bound_key(cfg, profile), "fault": _profile_dict(profile),
+                              "start": start}
     try:
         eta0 = operating_point(cfg)
         d = disturbance(profile, cfg.drive)
         windows = fault_windows(cfg, profile)
-        sol = _solve_windows(cfg, eta0, d, windows)
+        sol = _solve_windows(cfg, eta0, d, windows, guess)
         replay = simulate(cfg, eta0, d, sol["u"])
         base = simulate(cfg, eta0, d, with_signals=False)
     except Exception as exc:  # recorded, so that one bad fault does not stop a set
@@ -177,11 +239,48 @@ def solve_bound(cfg: Config, profile: Profile) -> tuple[dict[str, Any], dict[str
     record.update(
         status=sol["status"], success=sol["success"], iterations=sol["iterations"], solve_time=sol["solve_time"],
         build_time=sol["build_time"], formulation=cfg.ocp.formulation, windows=sol["windows"],
+        retries=[{"window": [w["lo"], w["hi"]], **r} for w in sol["windows"] for r in w["retries"]],
         nlp_objective=sol["objective"], nlp_cost=nlp_cost, replay_cost=metrics["cost"],
         smoothing_gap=metrics["cost"] - nlp_cost, u_max_abs=float(np.abs(sol["u"]).max()),
         replay_max_dv_dc=float(np.abs(replay["eta"][:, 1] - sol["eta_nlp"][:, 1]).max()),
         base_cost=base_metrics["cost"], metrics=metrics, base_metrics=base_metrics)
     return record, {**replay, "eta_nlp": sol["eta_nlp"]}
+
+
+def check_bound(cfg: Config, profile: Profile, record: dict[str, Any], runs: dict[str, tuple[float, Any]],
+                margin: float = 1e-12) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """The bound of ``profile`` against the controllers' replayed costs; re-solved where one beats it.
+
+    Parameters
+    ----------
+    record : the bound's record (:func:`solve_bound`)
+    runs : ``{controller: (cost, trajectory)}``, the cost of each controller's run on ``profile``
+        (same configuration) and a callable returning its trajectory (``eta``, ``u``, ``signals``),
+        called only for the controller the bound is re-solved from
+    margin : a controller beats the bound when its cost is below ``replay_cost - margin``
+
+    Returns
+    -------
+    ``(record, arrays)``: the lower of the bound and its re-solve warm-started from the cheapest
+    controller that beats it (:func:`solve_bound` with ``guess``), with ``check``:
+    ``beaten_by`` (controllers below the bound), and where it was re-solved ``resolved_from``,
+    ``first`` and ``resolved`` (``status``, ``replay_cost`` of each) and ``kept``
+    (``"first"`` or ``"resolved"``); ``arrays`` is the re-solve's trajectory when it is kept, else None.
+    """
+    bound = record.get("replay_cost", math.inf)
+    beaten = sorted((c, n) for n, (c, _) in runs.items() if math.isfinite(c) and c < bound - margin)
+    check: dict[str, Any] = {"beaten_by": [n for _, n in beaten]}
+    if not beaten:
+        return {**record, "check": check}, None
+    name = beaten[0][1]
+    new, arrays = solve_bound(cfg, profile, guess=runs[name][1](), start=name)
+    again = new.get("replay_cost", math.inf)
+    check.update(resolved_from=name, first={"status": record.get("status"), "replay_cost": bound},
+                 resolved={"status": new["status"], "replay_cost": again},
+                 kept="resolved" if again < bound else "first")
+    if again < bound:
+        return {**new, "check": check}, arrays
+    return {**record, "check": check}, None
 
 
 def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:
@@ -236,7 +335,7 @@ def _completed(cfg: Config, profiles: list[Profile], todo: list[int], workers: i
 
 def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None = None, scheduler: Any = None,
                    cache: str | Path | None = None, progress: bool = True, force: bool = False,
-                   worker_timeout: float = WORKER_TIMEOUT) -> list[dict]:
+                   retry_failed: bool = False, worker_timeout: float = WORKER_TIMEOUT) -> list[dict]:
     """OCP bounds of a list of faults, in parallel, cached.
 
     Parameters
@@ -251,6 +350,8 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
         :func:`bound_key`, so one folder serves any number of configurations
     progress : show a tqdm progress bar (stderr)
     force : recompute entries already in the cache
+    retry_failed : recompute the cached entries of failed solves only, reuse the successes
+        (``afe bounds --resume``)
     worker_timeout : s a Dask run waits with no worker connected before the rest is not run
 
     Returns
@@ -271,8 +372,14 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
       :func:`~ocp.closed_loop.simulate`) and ``eta_nlp``; read it with :func:`load_trajectory`.
       None for an ``error`` record.
 
-    Failed solves are records with ``success`` False, never exceptions; they are
-    cached like the others (``force=True`` retries them). A fault whose worker was lost (a dead
+    - ``windows``: per NLP window its steps ``lo``, ``hi``, ``status``, ``iterations`` and
+      ``retries``; ``retries`` (also flattened with their ``window``): each re-solve of a failed
+      window, its initial point (``from``), ``max_iter``, ``status`` and the status it followed
+    - ``start``: the initial point of the NLPs (``"base rollout"``, or a controller's run)
+
+    A window whose NLP fails is retried in the same run (:func:`_solve_window`); a fault that
+    still fails is a record with ``success`` False, never an exception; it is cached like the
+    others (``retry_failed=True`` retries the failures only, ``force=True`` everything). A fault whose worker was lost (a dead
     worker process, Dask's ``KilledWorker``, no Dask worker for ``worker_timeout`` s) gets a record
     with ``status`` ``"not run: ..."`` or ``"KilledWorker: ..."``, ``success`` False, ``lost`` True,
     no trajectory, and is not cached: the next call computes it. Ctrl-C stops the workers; what finished is cached.
@@ -282,6 +389,8 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     if workers < 1:
         raise ValueError(f"workers = {workers} is invalid: must be >= 1")
     results: list[dict | None] = [None if force else _cached(cache, cfg, p) for p in profiles]
+    if retry_failed:
+        results = [r if r is not None and r["success"] else None for r in results]
     todo = [i for i, r in enumerate(results) if r is None]
     from tqdm import tqdm
 

@@ -394,11 +394,17 @@ class ClosedLoopNlp:
         s = _slacks(eta[1:, 1] / p.v_ref, np.hypot(eta[1:, 2], eta[1:, 3]) / p.i_max, p.band)
         return np.hstack([u, eta[1:] / state_scale(self.cfg), s]).ravel()
 
-    def solve(self, eta0: np.ndarray, d: np.ndarray) -> OcpSolution:
-        """Bound from ``eta0`` (10,) under ``d`` (T, 3), starting from the base rollout; failures are in ``status``."""
+    def solve(self, eta0: np.ndarray, d: np.ndarray,
+              guess: tuple[np.ndarray, np.ndarray] | None = None) -> OcpSolution:
+        """Bound from ``eta0`` (10,) under ``d`` (T, 3); failures are in ``status``.
+
+        ``guess``: the initial point as ``(u (T, 2), eta (T, 10) at steps 1..T)``; default the base rollout.
+        """
         eta0, d = _check_inputs(eta0, d, self.steps)
-        base = simulate(self.cfg, eta0, d, with_signals=False)
-        sol, stats, elapsed = self.ipopt.call(self.pack(base["u"], base["eta"]),
+        if guess is None:
+            base = simulate(self.cfg, eta0, d, with_signals=False)
+            guess = (base["u"], base["eta"][1:])
+        sol, stats, elapsed = self.ipopt.call(self.pack(guess[0], np.vstack([eta0, guess[1]])),
                                               np.concatenate([eta0, d.ravel()]))
         w = np.asarray(sol["x"]).reshape(self.steps, _CW)
         eta = np.vstack([eta0, w[:, 2:2 + NX] * state_scale(self.cfg)])

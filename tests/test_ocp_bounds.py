@@ -58,12 +58,63 @@ def test_closed_loop_replay_within_smoothing_gap(closed_loop_cfg, tmp_path):
 
 
 @pytest.mark.parametrize("formulation", ["plant", "closed_loop"])
-def test_forced_failure_is_recorded(formulation, tmp_path):
+def test_forced_failure_is_recorded_with_its_retry(formulation, tmp_path):
     cfg = Config(ocp=OcpParams(max_iter=1, formulation=formulation))
     rec, = bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
     assert not rec["success"]
     assert rec["status"] == "Maximum_Iterations_Exceeded"
+    retry, = rec["retries"]  # from the last iterate, with 4 iterations: still too few
+    assert retry["from"] == "the last iterate" and retry["max_iter"] == 4 * cfg.ocp.max_iter
+    assert retry["status"] == "Maximum_Iterations_Exceeded" and retry["window"] == [0, STEPS]
     assert json.loads((tmp_path / f"{FAULT.name}-{rec['key']}.json").read_text())["status"] == rec["status"]
+
+
+def test_failed_window_retry_succeeds(tmp_path):
+    # 8 iterations do not solve this fault (17 needed), the retry's 32 do: the record says both
+    cfg = Config(ocp=OcpParams(max_iter=8))
+    rec, = bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    assert rec["success"], rec["status"]
+    retry, = rec["retries"]
+    assert retry["previous_status"] == "Maximum_Iterations_Exceeded" and retry["status"] == "Solve_Succeeded"
+
+
+def test_resume_retries_only_failures(cfg, tmp_path, monkeypatch):
+    profiles = [FAULT, phase_drop(STEPS, 60, 180, 0.5)]
+    bound_profiles(cfg, profiles[1:], workers=1, cache=tmp_path, progress=False)
+    real = bounds.build_nlp
+    with monkeypatch.context() as m:  # an Ipopt failure (iteration limit 1, retries included) on the first
+        m.setattr(bounds, "build_nlp", lambda c, n, **kw: real(c, n, **{**kw, "max_iter": 1}))
+        failed, = bound_profiles(cfg, profiles[:1], workers=1, cache=tmp_path, progress=False)
+    assert not failed["success"] and failed["retries"]
+    calls = _count_solves(monkeypatch)
+    recs = bound_profiles(cfg, profiles, workers=1, cache=tmp_path, progress=False)
+    assert calls == [] and not recs[0]["success"]  # without resume: the cached failure is reported
+    recs = bound_profiles(cfg, profiles, workers=1, cache=tmp_path, progress=False, retry_failed=True)
+    assert calls == [FAULT.name]  # the success is reused
+    assert recs[0]["success"] and recs[1]["success"]
+
+
+def test_bound_beaten_by_a_planted_u_is_resolved(cfg, tmp_path):
+    # a poor bound (3 Ipopt iterations per try) and a controller whose u is the optimum; re-solved with cfg
+    poor_cfg = Config(ocp=OcpParams(max_iter=3))
+    poor, = bound_profiles(poor_cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
+    good = load_trajectory(bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)[0])
+    d = disturbance(FAULT, cfg.drive)
+    planted = simulate(cfg, good["eta"][0], d, good["u"])
+    planted_cost = trajectory_metrics(planted, cfg)["cost"]
+    assert planted_cost < poor["replay_cost"]
+    runs = {"planted": (planted_cost, lambda: planted), "base": (poor["base_cost"], lambda: None)}
+    rec, arrays = bounds.check_bound(cfg, FAULT, poor, runs)
+    check = rec["check"]
+    assert check["beaten_by"] == ["planted"] and check["resolved_from"] == "planted"
+    assert check["first"]["status"] == poor["status"] and check["kept"] == "resolved"
+    assert rec["start"] == "planted" and rec["replay_cost"] == check["resolved"]["replay_cost"]
+    # warm-started at it: as low to Ipopt's tolerance (these costs are ~1e-11 against the base's ~20)
+    assert rec["replay_cost"] <= planted_cost + 1e-10
+    assert arrays is not None and arrays["u"].shape == (STEPS, 2)
+    # a bound that no controller beats is left as it is
+    same, none = bounds.check_bound(cfg, FAULT, rec, {"base": (poor["base_cost"], lambda: None)})
+    assert same["check"]["beaten_by"] == [] and none is None
 
 
 def test_dask_local_cluster_matches_local(cfg, tmp_path):
