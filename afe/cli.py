@@ -40,6 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, ExecutorError, FileExistsError, FileNotFoundError, ValueError) as exc:
         print(f"afe {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # writing a result failed (disk full, permissions, ...): what is written is kept
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"afe {args.command}: error: cannot write{where}: {exc.strerror or exc}; finished results are kept",
+              file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print(f"afe {args.command}: interrupted; finished results are kept", file=sys.stderr)
         return 130

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
 
-from afe.common import add_common, config_from, print_json
+from afe.common import add_common, config_from, output_dir, print_json
 from ocp.atomic import atomic_write
 from ocp.bounds import bound_profiles, default_cache, timing_summary
 from ocp.executor import WORKER_TIMEOUT
@@ -62,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ValueError(f"--workers {args.workers} is invalid: must be >= 1")
     label, profiles = _profiles(args, cfg)
-    out = Path(args.out)
+    out = output_dir(args.out)
     records = bound_profiles(cfg, profiles, workers=args.workers, scheduler=args.scheduler, cache=out,
                              force=args.force, retry_failed=args.resume, worker_timeout=args.worker_timeout)
     failures = [{"name": r["name"], "status": r["status"], "retries": r.get("retries", [])}

@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from afe.common import add_common, config_from, print_json
+from afe.common import add_common, config_from, output_dir, print_json
 from compare import controllers as registry
 from compare.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
 from compare.report import REPORT_FILES, write_report
@@ -54,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     options = parse_options([*args.option, *([f"rpb.checkpoint={args.checkpoint}"] if args.checkpoint else [])])
     controllers, missing = choose(args.controllers, options)
     tasks = build_tasks(cfg, controllers, args.scenarios, args.costly_scenarios)
-    out = Path(args.out)
+    out = output_dir(args.out)
     folder = RunFolder(out, run_key(cfg, options))
     target = out
     if not args.force and any((out / f).exists() for f in REPORT_FILES):

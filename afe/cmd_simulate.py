@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
-from afe.common import add_common, config_from, print_json, refuse_overwrite, save_npz
+from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite, save_npz
 from compare import controllers as registry
 from ocp.figures import plot_trajectories
 from ocp.metrics import trajectory_metrics
@@ -32,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
     profile = parse_profile(args.profile, cfg, args.steps)
     stem = f"{profile.name}_{args.controller}"
-    out = Path(args.out)
+    out = output_dir(args.out)
     paths = [out / f"{stem}.npz", out / f"{stem}.png"]
     refuse_overwrite(paths, args.force)
     options = {"checkpoint": args.checkpoint} if args.checkpoint else {}

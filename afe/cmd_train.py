@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-from pathlib import Path
 
-from afe.common import add_common, config_from, print_json
+from afe.common import add_common, config_from, output_dir, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,7 +29,7 @@ def run(args: argparse.Namespace) -> int:
     from rpb.train import train
 
     cfg = config_from(args)
-    out = Path(args.out)
+    out = output_dir(args.out)
     last, best = out / "last.safetensors", out / "best.safetensors"
     epochs = args.epochs
     if args.resume:

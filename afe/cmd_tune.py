@@ -8,7 +8,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from afe.common import add_common, config_from, print_json, refuse_overwrite
+from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite
 from ocp.params import load_config, save_config
 from ocp.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
 
@@ -43,8 +43,10 @@ def run(args: argparse.Namespace) -> int:
     if args.bandwidth or args.damping:
         targets = targets_from_specs(cfg.tuning, args.bandwidth, args.damping)
         cfg = cfg.replace(tuning=targets, controller=gains_from_targets(targets, cfg.drive, cfg.controller))
-    out = Path(args.out)
-    plots = [] if args.check or args.no_plots else [out / name for name in _PLOTS]
+    plots = [] if args.check or args.no_plots else [Path(args.out) / name for name in _PLOTS]
+    out = output_dir(args.out) if plots else Path(args.out)
+    if args.write:
+        output_dir(Path(args.write).parent, "--write's folder")
     refuse_overwrite(plots + ([Path(args.write)] if args.write else []), args.force)
     with warnings.catch_warnings():
         # python-control warns about its own poly-method conditioning; we use the frequency response

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +13,7 @@ from ocp.atomic import atomic_write
 from ocp.jsonio import dumps
 from ocp.params import Config, load_config
 
-__all__ = ["add_common", "config_from", "print_json", "refuse_overwrite", "save_npz"]
+__all__ = ["add_common", "config_from", "output_dir", "print_json", "refuse_overwrite", "save_npz"]
 
 
 def add_common(parser: argparse.ArgumentParser, out_default: str | None = None) -> None:
@@ -31,6 +32,25 @@ def config_from(args: argparse.Namespace) -> Config:
 def print_json(data: Any) -> None:
     """Strict JSON on stdout (NaN and infinities as null)."""
     print(dumps(data, indent=2))
+
+
+def output_dir(path: str | Path, what: str = "--out") -> Path:
+    """``path`` as a folder results can be written to, created if missing; checked before the work.
+
+    Raises ValueError saying what is wrong: ``path`` (or a folder above it) is a file, it cannot be
+    created, or it is not writable (a probe file is created and removed).
+    """
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists() and not p.is_dir():
+            raise ValueError(f"{what} {path} cannot be a folder: {p} is a file")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{what} {path} is not writable: {exc.strerror or exc}") from None
+    return path
 
 
 def refuse_overwrite(paths: list[Path], force: bool) -> None:
