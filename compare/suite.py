@@ -6,7 +6,8 @@ atomically as each run completes; the JSON is the completion marker. The key
 hashes the configuration and the code the results depend on (``ocp/``,
 ``rpb/`` with its checkpoints, the controller registry and the suite
 itself), so a stopped suite resumes where it stopped and a changed model
-never reuses stale results. Nothing in a run folder is ever overwritten.
+never reuses stale results. Nothing valid in a run folder is ever overwritten;
+a damaged file (torn, edited) is named in a warning and recomputed.
 
 The controllers come from the registry (:mod:`compare.controllers`). The
 offline OCP bound (the registry's ``bound`` role) is not a closed loop: its
@@ -35,6 +36,7 @@ from ocp.executor import WORKER_TIMEOUT, Lost, run_tasks
 from ocp.jsonio import dumps
 from ocp.params import Config, config_hash
 from ocp.steady_state import operating_point
+from ocp.stored import damaged, npz_problem, read_record
 
 from . import controllers as registry
 from .metrics import scenario_metrics
@@ -102,6 +104,7 @@ class RunFolder:
     def __init__(self, out: Path, key: str) -> None:
         self.path = Path(out) / "runs" / key
         self.key = key
+        self._done: dict[str, bool] = {}  # checked once per task: one warning for a damaged file
 
     def json_path(self, task: Task) -> Path:
         return self.path / f"{task.stem}.json"
@@ -110,7 +113,32 @@ class RunFolder:
         return self.path / f"{task.stem}.npz"
 
     def done(self, task: Task) -> bool:
-        return self.json_path(task).exists()
+        """Whether a whole result of ``task`` is stored. A damaged one (torn or edited JSON, another
+        task's record, an unreadable or missing trajectory) is named in a warning and is not done, so
+        that it is recomputed (and replaced)."""
+        if task.stem not in self._done:
+            self._done[task.stem] = self._check(task)
+        return self._done[task.stem]
+
+    def _check(self, task: Task) -> bool:
+        path = self.json_path(task)
+        rec = read_record(path, ("controller", "scenario", "metrics"))
+        if rec is None:
+            return False
+        metrics = rec["metrics"]
+        why = None
+        if (rec["controller"], rec["scenario"]) != (task.controller, task.scenario.name):
+            why = f"it holds {rec['controller']} on {rec['scenario']}"
+        elif not isinstance(metrics, dict) or not all(v is None or isinstance(v, (int, float))
+                                                      for v in metrics.values()):
+            why = "its metrics are not numbers"
+        elif self.traj_path(task).exists() or (metrics and task.scenario.name in TRAJ_SCENARIOS):
+            problem = npz_problem(self.traj_path(task), ("eta", "u", "d", "signals"))
+            why = f"trajectory {self.traj_path(task)}: {problem}" if problem else None
+        if why:
+            damaged(path, why)
+            return False
+        return True
 
     def write(self, task: Task, record: dict[str, Any], traj: dict[str, np.ndarray] | None) -> None:
         """Store a finished run: the trajectory first, then the JSON that marks it complete."""
@@ -118,6 +146,7 @@ class RunFolder:
         if traj is not None:
             atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
         atomic_write(self.json_path(task), lambda p: p.write_text(dumps(record, indent=1)))
+        self._done[task.stem] = True
 
     def read(self, task: Task) -> dict[str, Any]:
         rec = json.loads(self.json_path(task).read_text())

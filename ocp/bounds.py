@@ -36,6 +36,7 @@ from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
 from .steady_state import cache_dir, operating_point
+from .stored import damaged, npz_problem, read_record
 
 __all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
            "timing_summary"]
@@ -311,13 +312,31 @@ def _lost_record(cfg: Config, profile: Profile, lost: Lost) -> dict[str, Any]:
             "status": lost.reason, "success": False, "lost": True, "trajectory": None}
 
 
+#: keys of every cached record, and of one with a trajectory
+_KEYS = ("name", "key", "fault", "status", "success", "trajectory")
+_SOLVED_KEYS = ("iterations", "solve_time", "replay_cost", "base_cost", "metrics", "base_metrics")
+
+
 def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None:
-    json_path, _ = _paths(cache, profile.name, bound_key(cfg, profile))
-    try:
-        record = json.loads(json_path.read_text())
-    except (FileNotFoundError, ValueError):
-        return None  # absent, or torn by a crash outside the atomic rename: recompute
-    if record.get("trajectory") and not Path(record["trajectory"]).exists():
+    """The cached record of ``profile``; None when absent or damaged (named in a warning: torn or edited
+    JSON, keys missing, another key, an unreadable trajectory), so that it is recomputed."""
+    key = bound_key(cfg, profile)
+    json_path, _ = _paths(cache, profile.name, key)
+    record = read_record(json_path, _KEYS)
+    if record is None:
+        return None
+    why = None
+    if record["key"] != key:
+        why = f"its key is {record['key']!r}, not {key!r}"
+    elif record["trajectory"]:
+        missing = [k for k in _SOLVED_KEYS if k not in record]
+        problem = npz_problem(record["trajectory"], ("eta", "u", "d", "signals"))
+        if missing:
+            why = f"no {', '.join(missing)}"
+        elif problem:
+            why = f"trajectory {record['trajectory']}: {problem}"
+    if why:
+        damaged(json_path, why)
         return None
     return record
 

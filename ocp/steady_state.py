@@ -13,6 +13,7 @@ starts it from :func:`analytic_guess` (no simulation, so unstable gains too).
 from __future__ import annotations
 
 import json
+import math
 import os
 from functools import lru_cache
 from pathlib import Path
@@ -25,6 +26,7 @@ from .closed_loop import DivergedError, check_envelope, closed_loop_function, si
 from .frames import rotate_currents
 from .params import Config, config_hash
 from .scenarios import balanced, disturbance
+from .stored import damaged, read_record
 
 __all__ = ["dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point", "operating_point",
            "cache_dir"]
@@ -107,11 +109,13 @@ def _solve(cfg: Config) -> np.ndarray:
 @lru_cache(maxsize=16)
 def _operating_point(cfg: Config) -> tuple[float, ...]:
     path = cache_dir() / f"operating_point_{config_hash(cfg, ('drive', 'controller'))}.json"
-    if path.exists():
-        try:
-            return tuple(json.loads(path.read_text())["eta"])
-        except (ValueError, KeyError):
-            pass  # a corrupt cache entry is recomputed and rewritten
+    record = read_record(path, ("eta",))
+    if record is not None:
+        eta = record["eta"]
+        if isinstance(eta, list) and len(eta) == 10 and all(isinstance(v, (int, float)) and math.isfinite(v)
+                                                             for v in eta):
+            return tuple(float(v) for v in eta)
+        damaged(path, "eta is not 10 finite numbers")
     eta = _solve(cfg)
     atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"eta": eta.tolist()})))
     return tuple(eta.tolist())
