@@ -85,7 +85,8 @@ def test_after_a_fault_u_decays_and_the_trajectory_rejoins_the_base(cfg, eta0):
 def test_the_inputs_rpb_sees_are_per_unit(cfg, eta0):
     """Each measured input, scaled by its base, spans O(1) over the test profile's faults (base controller).
 
-    A base taken for the wrong signal (V for A, the grid's for the bus's) is off by 1.4 to 2000 times.
+    Peaks of 0.94 to 1.02 here; a base taken for another signal (i_max for V_g, V_g for v_ref, ...)
+    is off by at least 1.4 times.
     """
     traj = run_base(cfg, paper_profile(cfg), eta0)
     eta, d = traj["eta"][:-1], traj["d"]
@@ -93,7 +94,7 @@ def test_the_inputs_rpb_sees_are_per_unit(cfg, eta0):
               "tau_l": d[:, 0]}
     for names in (REN_MEASURED, MLP_INPUTS):
         peak = np.array([np.abs(signal[k]).max() for k in names]) * input_scale(cfg, names)
-        assert np.all((0.7 < peak) & (peak < 1.3)), dict(zip(names, peak))
+        assert np.all((0.9 < peak) & (peak < 1.1)), dict(zip(names, peak))
 
 
 @pytest.mark.slow
