@@ -5,7 +5,10 @@ import pytest
 import torch
 
 from compare.controllers import run_base
+from ocp.backends import NUMPY
+from ocp.closed_loop import STATES, step
 from ocp.params import Config, RenParams
+from ocp.per_unit import E_F, state_scale
 from ocp.scenarios import balanced, disturbance, fault_set, phase_drop
 from ocp.scenarios import test_profile as paper_profile
 from ocp.steady_state import operating_point
@@ -120,3 +123,19 @@ def test_compiled_step_gives_the_eager_loss_and_gradients():
     assert all(g.abs().max() > 0 for g in g0)  # every parameter takes part
     for a, b in zip(g0, g1):
         assert torch.allclose(b, a, rtol=1e-4, atol=1e-5 * float(a.abs().max()))
+
+
+def test_the_residual_of_e_f_is_exactly_zero(cfg):
+    """``state_base`` may put ``e_f`` on any base: its update reads v_dc and e_f only, never d.
+
+    So plant and internal model, fed the same state and u under different grid voltages, agree on
+    it bit for bit, and rPB's input for it is 0 at every step.
+    """
+    rng = np.random.default_rng(0)
+    eta = [rng.uniform(0.5, 1.5, 50) * b for b in state_scale(cfg)]
+    u = [rng.normal(0, 0.2, 50), rng.normal(0, 0.2, 50)]
+    d, d_other = ([np.full(50, cfg.drive.tau_l), rng.normal(0, 3000, 50), rng.normal(0, 3000, 50)]
+                  for _ in range(2))
+    (plant, _), (model, _) = step(eta, u, d, cfg, NUMPY), step(eta, u, d_other, cfg, NUMPY)
+    np.testing.assert_array_equal(plant[E_F], model[E_F])
+    assert np.abs(plant[STATES.index("i_a")] - model[STATES.index("i_a")]).min() > 0  # d does reach the rest
