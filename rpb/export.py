@@ -11,6 +11,11 @@ voltage. The rollout is one ``mapaccum`` over the augmented state
 function of the measured grid voltage alone (:func:`rpb.imc.window`), so it
 is computed before the rollout, step for step what an online evaluation
 gives.
+
+Generated C (:mod:`ocp.codegen`): :func:`controller_c` compiles
+:func:`controller_function` (its weights are constants of the code, so the
+cached library is keyed by them) and calls it through ``ctypes``;
+:func:`rollout_c` closes the loop around it, step by step as a drive would.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import casadi as ca
 import numpy as np
 import torch
 
+from ocp import codegen
 from ocp.closed_loop import closed_loop_function, signals_function
 from ocp.params import Config
 from ocp.scenarios import Profile, disturbance
@@ -30,7 +36,7 @@ from ocp.scenarios import Profile, disturbance
 from .checkpoint import load_model
 from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, state_base, window
 
-__all__ = ["SHIPPED", "controller_function", "imc_step_function", "run_rpb"]
+__all__ = ["SHIPPED", "controller_function", "imc_step_function", "controller_c", "rollout_c", "run_rpb"]
 
 #: the shipped controller, trained with the defaults (``afe train``), see rpb/checkpoints/paper.json
 SHIPPED = Path(__file__).parent / "checkpoints" / "paper.safetensors"
@@ -98,6 +104,13 @@ def imc_step_function(model: RpbModel, cfg: Config, plant_cfg: Config | None = N
                        ["z_next", "u"])
 
 
+def controller_c(model: RpbModel, cfg: Config) -> codegen.CFunction | None:
+    """:func:`controller_function` as generated C behind ``ctypes``; None without a C compiler."""
+    f = controller_function(model, cfg)
+    so = codegen.compile_function(f)
+    return None if so is None else codegen.CFunction(f, so)
+
+
 def _step_times(ctrl: ca.Function, z: np.ndarray, inp: np.ndarray, n: int) -> np.ndarray:
     """Seconds per call of the controller function at each step of the trajectory."""
     out = np.empty(z.shape[0] - 1)
@@ -107,6 +120,53 @@ def _step_times(ctrl: ca.Function, z: np.ndarray, inp: np.ndarray, n: int) -> np
         ctrl(*args)
         out[t] = time.perf_counter() - t0
     return out
+
+
+def _step_times_c(cf: codegen.CFunction, z: np.ndarray, inp: np.ndarray, n: int) -> np.ndarray:
+    """Seconds per call of the C controller (inputs written into its buffers, call, ``u`` read)."""
+    out = np.empty(z.shape[0] - 1)
+    ins = cf.inputs
+    for t in range(out.size):
+        t0 = time.perf_counter()
+        ins[0][:], ins[1][:], ins[2][:] = z[t, :10], z[t, 10:20], z[t, 20:20 + n]
+        ins[3][:], ins[4][:], ins[5][:] = inp[t, :3], inp[t, 3:6], inp[t, 6]
+        cf()
+        cf.outputs[0].copy()
+        out[t] = time.perf_counter() - t0
+    return out
+
+
+def rollout_c(model: RpbModel, cfg: Config, profile: Profile, eta0: np.ndarray,
+              plant_cfg: Config | None = None) -> dict[str, np.ndarray] | None:
+    """The IMC loop with the generated-C controller, one step at a time; None without a C compiler.
+
+    Returns ``eta`` (T+1, 10), ``u`` (T, 2) and ``step_time`` (T,) s (the C controller calls,
+    through ``ctypes``), for comparison with the CasADi rollout of :func:`run_rpb`.
+    """
+    cf = controller_c(model, cfg)
+    if cf is None:
+        return None
+    plant = closed_loop_function(plant_cfg or cfg)
+    d = disturbance(profile, (plant_cfg or cfg).drive)
+    d_nom = disturbance(profile, cfg.drive, nominal=True)
+    sigma = window(d[:, 1:3], cfg)
+    T = d.shape[0]
+    eta = np.zeros((T + 1, 10))
+    eta[0] = np.asarray(eta0, dtype=float).reshape(10)
+    u = np.zeros((T, 2))
+    step_time = np.zeros(T)
+    cf.inputs[1][:] = eta[0]
+    for t in range(T):
+        t0 = time.perf_counter()
+        cf.inputs[0][:] = eta[t]
+        cf.inputs[3][:], cf.inputs[4][:], cf.inputs[5][:] = d[t], d_nom[t], sigma[t]
+        cf()
+        u[t] = cf.outputs[0]
+        cf.swap(2, 1)  # x_next -> x
+        cf.swap(1, 2)  # hat_next -> hat
+        step_time[t] = time.perf_counter() - t0
+        eta[t + 1] = np.asarray(plant(eta[t], u[t], d[t])).ravel()
+    return {"eta": eta, "u": u, "step_time": step_time}
 
 
 def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
@@ -126,7 +186,8 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
     ``signals``) plus ``sigma`` (T,) and ``step_time`` (T,): the seconds of one
     call of :func:`controller_function` (REN, MLP and internal model; CasADi
     SX virtual machine, call overhead included) at each step, timed one call
-    at a time on the states of this trajectory.
+    at a time on the states of this trajectory; with a C compiler also
+    ``step_time_c`` (T,), the same calls of the generated C (:func:`controller_c`).
     """
     plant = plant_cfg or cfg
     if model is None:
@@ -144,5 +205,9 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
     u = np.asarray(u).T
     eta = z[:, :10]
     signals = np.asarray(signals_function(plant).map(T)(eta[:-1].T, u.T, d.T)).T
-    step_time = _step_times(controller_function(model, cfg), z, inp, n)
-    return {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma, "step_time": step_time}
+    out = {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma,
+           "step_time": _step_times(controller_function(model, cfg), z, inp, n)}
+    cf = controller_c(model, cfg)
+    if cf is not None:
+        out["step_time_c"] = _step_times_c(cf, z, inp, n)
+    return out

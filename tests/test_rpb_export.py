@@ -28,3 +28,20 @@ def test_torch_and_casadi_agree_over_a_fault(eta0, gamma):
     assert np.all(np.abs(res["eta"] - eta_t).max(axis=0) <= 1e-9 * scale_eta)
     assert res["signals"].shape[0] == 600 and res["step_time"].shape == (600,)
     assert np.all(res["step_time"] > 0)
+
+
+def test_generated_c_gives_the_casadi_u_over_a_fault(eta0):
+    from ocp import codegen
+    from rpb.export import rollout_c
+
+    if codegen.compiler() is None:
+        pytest.skip("no C compiler: the Python path runs instead")
+    cfg = Config(rpb=RenParams(init_std=0.3))
+    model = RpbModel(cfg, seed=1)
+    prof = phase_drop(600, 100, 400, 0.8)
+    ref = run_rpb(cfg, prof, eta0, model=model)
+    res = rollout_c(model, cfg, prof, eta0)
+    assert np.abs(ref["u"]).max() > 0.05
+    assert np.abs(res["u"] - ref["u"]).max() <= 1e-12
+    assert np.abs(res["eta"] - ref["eta"]).max(axis=0).max() <= 1e-9
+    assert ref["step_time_c"].shape == (600,) and np.all(ref["step_time_c"] > 0)
