@@ -9,7 +9,7 @@ import numpy as np
 from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite, save_npz
 from compare import controllers as registry
 from ocp.figures import plot_trajectories
-from ocp.metrics import trajectory_metrics
+from ocp.metrics import STEP_TIME_KEYS, step_time_summary, trajectory_metrics
 from ocp.scenarios import parse_profile
 from ocp.steady_state import operating_point
 
@@ -37,10 +37,9 @@ def run(args: argparse.Namespace) -> int:
     options = {"checkpoint": args.checkpoint} if args.checkpoint else {}
     traj = registry.runner(args.controller)(cfg, profile, operating_point(cfg), **options)
     metrics = trajectory_metrics(traj, cfg)
-    if "step_time" in traj:
-        st = traj["step_time"]
-        metrics.update(step_time_median=float(np.median(st)), step_time_p95=float(np.percentile(st, 95)),
-                       step_time_max=float(st.max()), step_time_ratio=float(np.median(st) / cfg.drive.h))
+    for key in STEP_TIME_KEYS:
+        if key in traj and np.size(traj[key]):
+            metrics.update(step_time_summary(traj[key], cfg.drive.h, key))
     save_npz(paths[0], **traj)
     plot_trajectories({args.controller: traj}, cfg, paths[1], title=f"{args.controller} on {profile.name}")
     if args.json:

@@ -20,7 +20,7 @@ from compare.scenarios import family
 from ocp.bounds import bound_profiles, default_cache, load_trajectory, timing_summary
 from ocp.closed_loop import simulate
 from ocp.figures import plot_trajectories
-from ocp.metrics import trajectory_metrics
+from ocp.metrics import step_time_summary, trajectory_metrics
 from ocp.mpc import mpc_rollout
 from ocp.params import Config
 from ocp.scenarios import Fault, Profile, disturbance, fault_set, phase_drop
@@ -89,9 +89,7 @@ def main() -> None:
             st = tr["step_time"]
             m = trajectory_metrics(tr, cfg)
             report[f"{label}_{prof.name}"] = {
-                **{k: m[k] for k in KEYS}, "step_time_median": float(np.median(st)),
-                "step_time_p95": float(np.percentile(st, 95)), "step_time_max": float(st.max()),
-                "ratio_median_to_h": float(np.median(st) / cfg.drive.h),
+                **{k: m[k] for k in KEYS}, **step_time_summary(st, cfg.drive.h),
                 "solver_success_fraction": float(tr["solver_success"].mean())}
             trajs[label] = tr
         plot_trajectories(trajs, cfg, out / f"mpc_{prof.name}.png", title=f"NMPC on {prof.name}")

@@ -14,11 +14,11 @@ import math
 import numpy as np
 
 from ocp.closed_loop import SIGNALS
-from ocp.metrics import longest_run, trajectory_metrics
+from ocp.metrics import STEP_TIME_KEYS, longest_run, step_time_summary, trajectory_metrics
 from ocp.params import Config
 
 __all__ = ["PEAKS_HZ", "amplitude_spectrum", "harmonic_content", "current_spectrum", "residual",
-           "step_time_metrics", "slice_trajectory", "scenario_metrics", "modulation_norm"]
+           "slice_trajectory", "scenario_metrics", "modulation_norm"]
 
 #: frequencies of the peaks reported in paper Section 4, Hz
 PEAKS_HZ = (50, 150, 250, 550, 650)
@@ -119,14 +119,6 @@ def residual(traj: dict[str, np.ndarray], base: dict[str, np.ndarray], cfg: Conf
     }
 
 
-def step_time_metrics(step_time: np.ndarray, h: float) -> dict[str, float]:
-    """Median and 95th percentile of the computation time per control step, s, and their ratio to ``h``."""
-    st = np.asarray(step_time, dtype=float)
-    med, p95 = float(np.median(st)), float(np.percentile(st, 95))
-    return {"step_time_median": med, "step_time_p95": p95, "step_time_ratio": med / h,
-            "step_time_p95_ratio": p95 / h}
-
-
 def slice_trajectory(traj: dict[str, np.ndarray], a: int, b: int) -> dict[str, np.ndarray]:
     """The part of a trajectory on steps ``[a, b)``: ``eta[a..b]``, ``d``/``u``/``signals[a..b-1]``.
 
@@ -134,7 +126,7 @@ def slice_trajectory(traj: dict[str, np.ndarray], a: int, b: int) -> dict[str, n
     the states ``eta[a+1..b]``, i.e. of a fault window.
     """
     out = {"eta": traj["eta"][a:b + 1]}
-    for k in ("d", "u", "signals", "step_time"):
+    for k in ("d", "u", "signals", *STEP_TIME_KEYS):
         if k in traj:
             out[k] = traj[k][a:b]
     return out
@@ -162,7 +154,8 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     -------
     The keys of :func:`ocp.metrics.trajectory_metrics`, plus ``longest_above_i_max`` (s),
     the spectrum keys of :func:`current_spectrum`, the residual keys of :func:`residual`
-    and the step-time keys of :func:`step_time_metrics`; ``solver_fail_frac``, the share of
+    and the keys of :func:`ocp.metrics.step_time_summary` of each series of
+    :data:`ocp.metrics.STEP_TIME_KEYS` the trajectory has; ``solver_fail_frac``, the share of
     steps whose online solve failed, where the trajectory has ``solver_success`` (T,).
     Keys that do not apply are left out.
     """
@@ -175,8 +168,9 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     if base is not None:
         end = after if after is not None else (fault[1] if fault is not None else 0)
         out.update(residual(traj, base, cfg, end))
-    if "step_time" in traj:
-        out.update(step_time_metrics(traj["step_time"], p.h))
+    for key in STEP_TIME_KEYS:
+        if key in traj and np.size(traj[key]):
+            out.update(step_time_summary(traj[key], p.h, key))
     if "solver_success" in traj:  # online optimisers (MPC) report each step's solve
         out["solver_fail_frac"] = float(1.0 - np.mean(traj["solver_success"]))
     return out

@@ -9,7 +9,11 @@ from .closed_loop import SIGNALS, check_envelope
 from .loss import stage_terms
 from .params import Config
 
-__all__ = ["longest_run", "trajectory_metrics"]
+__all__ = ["longest_run", "trajectory_metrics", "step_time_summary", "STEP_TIME_KEYS"]
+
+#: per-step computation-time series a trajectory may carry: the path it ran on, the generated C
+#: and the CasADi (Python) path, each summarised by :func:`step_time_summary` under its own name
+STEP_TIME_KEYS = ("step_time", "step_time_c", "step_time_py")
 
 
 def longest_run(mask: np.ndarray) -> int:
@@ -55,3 +59,14 @@ def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, fl
         k = SIGNALS.index("m_norm_raw")
         out["time_m_saturated"] = float((traj["signals"][:, k] > p.m_max).sum() * p.h)
     return out
+
+
+def step_time_summary(step_time: np.ndarray, h: float, prefix: str = "step_time") -> dict[str, float]:
+    """Median, 95th percentile and worst computation time per control step, s, and their ratios to ``h``.
+
+    Keys ``{prefix}_median``, ``_p95``, ``_max``, ``_ratio`` (median / h) and ``_p95_ratio``.
+    """
+    st = np.asarray(step_time, dtype=float)
+    med, p95 = float(np.median(st)), float(np.percentile(st, 95))
+    return {f"{prefix}_median": med, f"{prefix}_p95": p95, f"{prefix}_max": float(st.max()),
+            f"{prefix}_ratio": med / h, f"{prefix}_p95_ratio": p95 / h}

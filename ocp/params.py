@@ -49,7 +49,7 @@ def _f(default: Any, rule: str, doc: str = "") -> Any:
     """A dataclass field with a validation ``rule``.
 
     Rules: ``pos`` (> 0), ``neg`` (< 0), ``nonneg`` (>= 0), ``unit`` (in [0, 1]),
-    ``posint`` (integer >= 1), ``nonnegint`` (integer >= 0), ``any`` (finite).
+    ``posint`` (integer >= 1), ``nonnegint`` (integer >= 0), ``any`` (finite), ``str``, ``bool``.
     """
     return field(default=default, metadata={"rule": rule, "doc": doc})
 
@@ -75,6 +75,10 @@ def _validate(obj: Any, section: str) -> None:
             low = 1 if rule == "posint" else 0
             if value < low:
                 raise ConfigError(f"{name} = {value!r} is invalid: must be an integer >= {low}")
+            continue
+        if rule == "bool":
+            if not isinstance(value, bool):
+                raise ConfigError(f"{name} = {value!r} is invalid: must be true or false")
             continue
         if rule == "str":
             if not isinstance(value, str):
@@ -357,6 +361,34 @@ class MpcParams(_Section):
                          "does not drift along the flat directions of the loss")
 
 
+#: QP solvers of the CasADi wheel that ``mpc-rti`` can use on its condensed (dense) QP
+RTI_QP_SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "piqp", "qrqp", "highs")
+
+
+@dataclass(frozen=True)
+class RtiParams(_Section):
+    """Real-time-iteration NMPC (``mpc-rti``, :mod:`ocp.mpc_rti`)."""
+
+    _section = "rti"
+    horizon: int = _f(10, "posint", "prediction steps (multiple shooting)")
+    qp_solver: str = _f("daqp", "str", "solver of the condensed QP: " + ", ".join(RTI_QP_SOLVERS))
+    u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")
+    levenberg: float = _f(1e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
+                          "Gauss-Newton Hessian (the change of u per iteration)")
+    i_limit: float = _f(0.98, "pos", "|i_g| limit of the QP, per unit of i_max (linearised; slack-softened)")
+    i_penalty: float = _f(100.0, "nonneg", "L1 weight of the |i_g| slack (exact penalty) on top of loss.alpha_i")
+    u_max: float = _f(10.0, "pos", "bound on |u| components (wide: after a deep fault u cancels the wound-up "
+                      "m_b of the cascade, beyond 1)")
+    codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")
+    python_steps: int = _f(100, "nonnegint", "C path: steps on which the CasADi (Python) step is also timed "
+                           "and checked against the C step")
+
+    def _check(self) -> None:
+        if self.qp_solver not in RTI_QP_SOLVERS:
+            raise ConfigError(f"rti.qp_solver = {self.qp_solver!r} is invalid: must be one of "
+                              f"{', '.join(RTI_QP_SOLVERS)}")
+
+
 _SECTIONS: dict[str, type] = {
     "drive": DriveParams,
     "controller": ControllerParams,
@@ -367,6 +399,7 @@ _SECTIONS: dict[str, type] = {
     "train": TrainParams,
     "ocp": OcpParams,
     "mpc": MpcParams,
+    "rti": RtiParams,
 }
 
 
@@ -383,6 +416,7 @@ class Config:
     train: TrainParams = field(default_factory=TrainParams)
     ocp: OcpParams = field(default_factory=OcpParams)
     mpc: MpcParams = field(default_factory=MpcParams)
+    rti: RtiParams = field(default_factory=RtiParams)
 
     def __post_init__(self) -> None:
         p = self.drive

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from compare.metrics import (amplitude_spectrum, current_spectrum, harmonic_content, residual, scenario_metrics,
-                             slice_trajectory, step_time_metrics)
+                             slice_trajectory)
 from ocp.closed_loop import SIGNALS
 from ocp.metrics import trajectory_metrics
 from ocp.params import Config
@@ -106,10 +106,14 @@ def test_residual_against_base() -> None:
         residual(slice_trajectory(tr, 0, 10), base, CFG, 0)
 
 
-def test_step_time_metrics() -> None:
+def test_step_time_summary() -> None:
+    from ocp.metrics import step_time_summary
+
     st = np.full(100, 50e-6)
     st[-5:] = 1e-3
-    m = step_time_metrics(st, P.h)
+    m = step_time_summary(st, P.h)
+    assert m["step_time_max"] == pytest.approx(1e-3)
+    assert step_time_summary(st, P.h, "step_time_c")["step_time_c_p95"] == m["step_time_p95"]
     assert m["step_time_median"] == pytest.approx(50e-6)
     assert m["step_time_ratio"] == pytest.approx(0.2)
     assert 50e-6 <= m["step_time_p95"] <= 1e-3

@@ -1,0 +1,414 @@
+"""Real-time-iteration NMPC (``mpc-rti``): one Gauss-Newton SQP iteration per step, generated C.
+
+The same prediction model and loss as the Ipopt NMPC of :mod:`ocp.mpc`, solved
+the way real-time NMPC is done in practice (Diehl's real-time iteration, as in
+acados): per sampling period one SQP iteration of the multiple-shooting
+problem, split into
+
+- a **feedback phase**: when ``eta_t`` is measured, one QP whose data were
+  prepared beforehand is solved with the new initial-state deviation, and
+  ``u_t`` is applied;
+- a **preparation phase**: the primal solution is shifted by one step
+  (warm start), the closed loop is linearised along it and the QP of the next
+  step is condensed, before the next measurement arrives.
+
+Model: the closed loop :func:`ocp.closed_loop.step` (plant + PI cascade, the
+exact ``fmin``/``fmax`` clamps) over the rPB offset ``u``, in the per-unit
+states of :func:`ocp.nlp.state_scale`, multiple shooting over ``rti.horizon``
+steps: ``z_{k+1} = F(z_k, u_k, d_k)``. Loss: the spec loss of :mod:`ocp.loss`
+in slack form, as :mod:`ocp.nlp` writes it (``alpha_nom (v-1)^2 + alpha_v
+(s_lo^2 + s_hi^2) + alpha_i s_i^2``, ``1 - band <= v + s_lo - s_hi <= 1 +
+band``), plus ``rti.u_weight |u_k|^2``. Its Gauss-Newton Hessian is exact in
+the outputs (the loss is quadratic in ``v`` and the slacks).
+
+Constraints, linearised along the guess: ``|m_b + u| <= m_max`` (the
+saturation stays inactive, as in the closed-loop NLP), ``|u_j| <= rti.u_max``,
+and the current limit as a constraint ``|i_g| / i_max - s_i <= rti.i_limit``
+whose slack costs the spec's ``alpha_i s_i^2`` plus an exact L1 penalty
+``rti.i_penalty s_i``: the limit holds whenever the QP can keep it, with a
+margin (``i_limit`` < 1) for the error of the linearised norm and of the
+prediction.
+
+Condensing: the state deviations are eliminated,
+``dz_k = Phi_k dz_0 + Gamma_k du + c_k`` (``c_k`` carries the shooting
+defects), leaving a dense QP in ``[du (2N), s (3N)]`` with ``3N`` rows, solved
+by ``rti.qp_solver`` (default ``daqp``, a dual active-set solver for dense QPs;
+the others of :data:`ocp.params.RTI_QP_SOLVERS` work too). The initial-state
+deviation enters the gradient and the row bounds linearly, so the feedback
+phase is one QP solve and a matrix-vector product.
+
+Fallback: a QP whose solution is not finite or violates its own constraints
+(beyond 1e-4, per unit) counts as failed; the step applies ``u = 0`` (the base
+controller) and the next guess is the base controller's rollout (cold start).
+``solver_success`` records each step.
+
+Prediction of the disturbance: **causal** (``mpc-rti``) holds the measured
+grid-voltage phasor rotating at the nominal frequency and the load torque, as
+:func:`ocp.mpc.held_disturbance` (computed inside the step); **oracle**
+(``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
+
+The whole step (feedback, shift, preparation) is one CasADi MX ``Function``
+``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok)``, whose ``mem`` holds
+the guess and the prepared QP. The **C path** (default when a C compiler is
+present, ``rti.codegen``) compiles it with :mod:`ocp.codegen` and calls it
+through ``ctypes``; the **Python path** evaluates the same ``Function`` in
+CasADi's virtual machine. ``step_time`` is the wall time of a whole step of
+the path used (what must fit into the period ``h``); on the C path the first
+``rti.python_steps`` steps are also run through the Python path
+(``step_time_py``), which must give the same ``u``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from . import codegen
+from .backends import CASADI
+from .closed_loop import SIGNALS, signals_function, step
+from .nlp import state_scale
+from .params import Config
+from .pi_cascade import norm2
+from .scenarios import Profile, disturbance
+
+__all__ = ["RtiController", "rti_controller", "mpc_rti_rollout", "run_mpc_rti", "run_mpc_rti_oracle"]
+
+NX, NU, NS = 10, 2, 3
+_K_MRAW = SIGNALS.index("m_norm_raw")
+#: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
+_BIG = 1e3
+#: largest constraint violation of an accepted QP solution (per unit)
+_FEAS_TOL = 1e-4
+#: shared libraries of the CasADi wheel a generated QP call links against
+_LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qpoases": ("casadi_conic_qpoases",),
+         "proxqp": ("casadi_conic_proxqp",), "piqp": ("casadi_conic_piqp",), "qrqp": (), "highs": ("highs",)}
+
+
+@lru_cache(maxsize=8)
+def _stage(cfg: Config) -> ca.Function:
+    """SX ``stage(z, u, d) -> (z_next, A, B, m, Jm_z, Jm_u)`` in per-unit states; ``m = |m_b + u| / m_max``."""
+    sc = state_scale(cfg)
+    z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
+    eta = z * ca.DM(sc)
+    nxt, sig = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
+    zn = ca.vertcat(*nxt) / ca.DM(sc)
+    m = sig[_K_MRAW] / cfg.drive.m_max
+    return ca.Function("rti_stage", [z, u, d],
+                       [zn, ca.jacobian(zn, z), ca.jacobian(zn, u), m, ca.jacobian(m, z), ca.jacobian(m, u)])
+
+
+@lru_cache(maxsize=8)
+def _current(cfg: Config) -> ca.Function:
+    """SX ``current(z) -> (|i_g| / i_max, its gradient (1, 10))``."""
+    sc = state_scale(cfg)
+    z = ca.SX.sym("z", NX)
+    i_pu = norm2(CASADI, z[2] * sc[2], z[3] * sc[3]) / cfg.drive.i_max
+    return ca.Function("rti_current", [z], [i_pu, ca.jacobian(i_pu, z)])
+
+
+def _held(cfg: Config, d_t: ca.MX, n: int) -> ca.MX:
+    """(3, n) causal prediction of :func:`ocp.mpc.held_disturbance` as an MX expression of ``d_t`` (3)."""
+    p = cfg.drive
+    cols = []
+    for k in range(n):
+        th = 2 * np.pi * p.f_grid * p.h * k
+        c, s = float(np.cos(th)), float(np.sin(th))
+        cols.append(ca.vertcat(d_t[0], c * d_t[1] - s * d_t[2], s * d_t[1] + c * d_t[2]))
+    return ca.horzcat(*cols)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Offsets of the parts of ``mem``: the guess ``Z`` (10, N+1), ``U`` (2, N) and the QP data."""
+
+    n: int
+
+    @property
+    def nv(self) -> int:
+        return (NU + NS) * self.n
+
+    @property
+    def nc(self) -> int:
+        return 3 * self.n
+
+    def parts(self) -> list[tuple[str, tuple[int, int]]]:
+        n, nv, nc = self.n, self.nv, self.nc
+        return [("Z", (NX, n + 1)), ("U", (NU, n)), ("H", (nv, nv)), ("g0", (nv, 1)), ("Gx", (nv, NX)),
+                ("A", (nc, nv)), ("b0", (nc, 1)), ("Ax", (nc, NX)), ("Phi", (NX * n, NX)),
+                ("Gam", (NX * n, NU * n)), ("c", (NX * n, 1))]
+
+    @property
+    def size(self) -> int:
+        return sum(r * c for _, (r, c) in self.parts())
+
+    def split(self, mem: ca.MX) -> dict[str, ca.MX]:
+        out, k = {}, 0
+        for name, (r, c) in self.parts():
+            out[name] = ca.reshape(mem[k:k + r * c], r, c)
+            k += r * c
+        return out
+
+    def join(self, parts: dict[str, ca.MX]) -> ca.MX:
+        return ca.vertcat(*[ca.vec(ca.densify(parts[name])) for name, _ in self.parts()])
+
+
+def _prepare(cfg: Config, lay: _Layout, Z: ca.MX, U: ca.MX, D: ca.MX) -> dict[str, ca.MX]:
+    """Linearise along the guess ``Z`` (10, N+1), ``U`` (2, N) under ``D`` (3, N) and condense the QP."""
+    n, p, w, r = lay.n, cfg.drive, cfg.loss, cfg.rti
+    sc1 = state_scale(cfg)[1] / p.v_ref  # v (per unit of v_ref) per unit of z[1]
+    zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
+    ip, Jiz = _current(cfg).map(n)(Z[:, 1:])
+    a = zn - Z[:, 1:]  # shooting defects
+    phi, gam, c = ca.MX.eye(NX), ca.MX(NX, NU * n), ca.MX(NX, 1)
+    rows_u, rows_x, rows_b, phis, gams, cs = [], [], [], [], [], []
+    rv_u, rv_x, rv_b = [], [], []
+    for k in range(n):
+        # |m_b + u| at stage k, in (dz_k, du_k)
+        jmz = Jmz[:, NX * k:NX * (k + 1)]
+        e_u = ca.horzcat(ca.MX(1, NU * k), Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NU * (n - k - 1)))
+        m_row = (ca.mtimes(jmz, gam) + e_u, ca.mtimes(jmz, phi), m[k] + ca.mtimes(jmz, c))
+        Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
+        head = [ca.mtimes(Ak, gam[:, :NU * k])] if k else []
+        gam = ca.horzcat(*head, Bk, ca.MX(NX, NU * (n - k - 1)))
+        phi = ca.mtimes(Ak, phi)
+        c = ca.mtimes(Ak, c) + a[:, k]
+        phis.append(phi), gams.append(gam), cs.append(c)
+        # v_dc and |i_g| at state k+1
+        jiz = Jiz[:, NX * k:NX * (k + 1)]
+        v_bar = Z[1, k + 1] * sc1
+        rv_u.append(sc1 * gam[1, :]), rv_x.append(sc1 * phi[1, :]), rv_b.append(v_bar + sc1 * c[1])
+        i_row = (ca.mtimes(jiz, gam), ca.mtimes(jiz, phi), ip[k] + ca.mtimes(jiz, c))
+        rows_u += [sc1 * gam[1, :], i_row[0], m_row[0]]
+        rows_x += [sc1 * phi[1, :], i_row[1], m_row[1]]
+        rows_b += [v_bar + sc1 * c[1], i_row[2], m_row[2]]
+    # slack columns: per stage [s_lo, s_hi, s_i]; rows per stage [v + s_lo - s_hi, i - s_i, m]
+    a_s = ca.DM.zeros(lay.nc, NS * n)
+    for k in range(n):
+        a_s[3 * k, 3 * k], a_s[3 * k, 3 * k + 1], a_s[3 * k + 1, 3 * k + 2] = 1.0, -1.0, -1.0
+    A_qp = ca.horzcat(ca.vertcat(*rows_u), ca.sparsify(a_s))
+    # Gauss-Newton Hessian and gradient (the QP minimises 1/2 x'Hx + g'x)
+    sq = np.sqrt(w.alpha_nom)
+    Ru, Rx, R0 = sq * ca.vertcat(*rv_u), sq * ca.vertcat(*rv_x), sq * (ca.vertcat(*rv_b) - 1.0)
+    u_vec = ca.vec(U)
+    h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * ca.MX.eye(NU * n))
+    h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_v, 2 * w.alpha_i], n)))
+    H = ca.diagcat(h_uu, ca.sparsify(h_ss))
+    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * u_vec), ca.DM(np.tile([0.0, 0.0, r.i_penalty], n)))
+    Gx = ca.vertcat(2 * ca.mtimes(Ru.T, Rx), ca.MX(NS * n, NX))
+    return {"Z": Z, "U": U, "H": H, "g0": g0, "Gx": Gx, "A": A_qp, "b0": ca.vertcat(*rows_b),
+            "Ax": ca.vertcat(*rows_x), "Phi": ca.vertcat(*phis), "Gam": ca.vertcat(*gams), "c": ca.vertcat(*cs)}
+
+
+def _qp_solver(cfg: Config, lay: _Layout) -> ca.Function:
+    r = cfg.rti
+    h_sp = ca.Sparsity.dense(lay.nv, lay.nv)
+    a_sp = ca.Sparsity.dense(lay.nc, lay.nv)
+    opts: dict[str, Any] = {"error_on_fail": False}
+    if r.qp_solver in ("qpoases",):
+        opts["printLevel"] = "none"
+    if r.qp_solver in ("osqp",):
+        opts["osqp"] = {"verbose": False}
+    if r.qp_solver in ("highs",):
+        opts["highs"] = {"output_flag": False}
+    return ca.conic("rti_qp", r.qp_solver, {"h": h_sp, "a": a_sp}, opts)
+
+
+def _bounds(cfg: Config, lay: _Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, ca.MX]:
+    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``."""
+    p, r, n = cfg.drive, cfg.rti, lay.n
+    lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
+    ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, 1.0], n))
+    u_vec = ca.vec(U)
+    lbx = ca.vertcat(-r.u_max - u_vec, ca.DM.zeros(NS * n))
+    ubx = ca.vertcat(r.u_max - u_vec, ca.DM.ones(NS * n) * _BIG)
+    return lb, ub, lbx, ubx
+
+
+@dataclass(frozen=True)
+class RtiController:
+    """The compiled pieces of one RTI configuration.
+
+    Attributes
+    ----------
+    step : ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok[2])`` (``ok = [QP accepted, its largest
+        constraint violation]``); ``d_in`` is the measured
+        ``d_t`` (3) (causal) or ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) (oracle)
+    init : ``rti_init(eta[10], d_in) -> mem``: the cold start (base-controller rollout)
+    oracle : whether ``d_in`` is the true future
+    so : the compiled ``step`` (None without a C compiler or with ``rti.codegen = false``)
+    libs : the libraries it links against
+    """
+
+    cfg: Config
+    horizon: int
+    oracle: bool
+    step: ca.Function
+    init: ca.Function
+    mem_size: int
+    so: Any
+    libs: tuple[str, ...]
+
+    def d_in(self, d: np.ndarray, t: int) -> np.ndarray:
+        """The ``d_in`` of step ``t`` from the disturbance ``d`` (T + N + 1, 3) (oracle) or (T, 3) (causal)."""
+        return d[t:t + self.horizon + 1].ravel() if self.oracle else d[t]
+
+
+@lru_cache(maxsize=8)
+def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiController:
+    """Build (and, with ``rti.codegen`` and a C compiler, compile) the RTI step of ``cfg``.
+
+    Parameters
+    ----------
+    cfg : model, loss and ``cfg.rti`` settings
+    oracle : the step takes the true future disturbance instead of the measurement
+    horizon : overrides ``cfg.rti.horizon``
+    """
+    n = horizon if horizon is not None else cfg.rti.horizon
+    lay = _Layout(n)
+    sc = ca.DM(state_scale(cfg))
+    eta = ca.MX.sym("eta", NX)
+    d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else 3)
+    mem = ca.MX.sym("mem", lay.size)
+    D = ca.reshape(d_in, 3, n + 1) if oracle else _held(cfg, d_in, n + 1)
+    stage = _stage(cfg)
+    z0 = eta / sc
+
+    def cold(z_start: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """Base-controller rollout over D[:, 0..N]: (N + 2) states."""
+        zs = [z_start]
+        for k in range(n + 1):
+            zs.append(stage(zs[-1], ca.DM.zeros(NU), D[:, k])[0])
+        return ca.horzcat(*zs), ca.MX(NU, n)
+
+    # feedback
+    q = lay.split(mem)
+    dz0 = z0 - q["Z"][:, 0]
+    lb, ub, lbx, ubx = _bounds(cfg, lay, q["U"])
+    shift = q["b0"] + ca.mtimes(q["Ax"], dz0)
+    lba, uba = lb - shift, ub - shift
+    sol = _qp_solver(cfg, lay)(h=q["H"], g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba, uba=uba,
+                               lbx=lbx, ubx=ubx)
+    x = sol["x"]
+    ax = ca.mtimes(q["A"], x)
+    viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
+    ok = viol <= _FEAS_TOL  # false for NaN too
+    du = ca.reshape(x[:NU * n], NU, n)
+    u_new = q["U"] + du
+    u_out = ca.if_else(ok, u_new[:, 0], ca.DM.zeros(NU))
+    dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
+    z_new = q["Z"] + ca.horzcat(dz0, ca.reshape(dz, NX, n))
+    # shift (warm start) or cold start, then the preparation of the next step
+    z_tail = stage(z_new[:, n], u_new[:, n - 1], D[:, n])[0]
+    z_warm = ca.horzcat(z_new[:, 1:], z_tail)
+    u_warm = ca.horzcat(u_new[:, 1:], u_new[:, n - 1])
+    z_cold, u_cold = cold(z0)
+    z_next = ca.if_else(ok, z_warm, z_cold[:, 1:])
+    u_next = ca.if_else(ok, u_warm, u_cold)
+    mem_next = lay.join(_prepare(cfg, lay, z_next, u_next, D[:, 1:]))
+    step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol)], ["eta", "d_in", "mem"],
+                          ["u", "mem_next", "ok"])
+    z_init, u_init = cold(z0)
+    init_fn = ca.Function("rti_init", [eta, d_in], [lay.join(_prepare(cfg, lay, z_init[:, :n + 1], u_init,
+                                                                       D[:, :n]))], ["eta", "d_in"], ["mem"])
+    libs = _LIBS.get(cfg.rti.qp_solver, ())
+    so = codegen.compile_function(step_fn, libs) if cfg.rti.codegen else None
+    return RtiController(cfg, n, oracle, step_fn, init_fn, lay.size, so, libs)
+
+
+def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,
+                    plant_cfg: Config | None = None, path: str = "auto",
+                    horizon: int | None = None) -> dict[str, np.ndarray]:
+    """Run the RTI NMPC on ``profile`` from ``eta0`` (10,).
+
+    Parameters
+    ----------
+    cfg : the model the controller predicts with (``cfg.rti``)
+    oracle : predict with the true future disturbance
+    plant_cfg : the drive it acts on (default ``cfg``)
+    path : ``"c"`` (generated C through ctypes), ``"python"`` (the CasADi Function) or ``"auto"``
+        (C when compiled, else Python)
+    horizon : overrides ``cfg.rti.horizon``
+
+    Returns
+    -------
+    The trajectory dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,) s (the path
+    used), ``solver_success`` (T,) bool (False: QP failed, ``u = 0`` applied), ``c_path`` (bool, 0-d)
+    and, on the C path, ``step_time_py`` (K,) s of the Python path on the first
+    ``rti.python_steps`` steps (same inputs, checked to give the same ``u`` to 1e-9).
+    """
+    from .closed_loop import closed_loop_function
+
+    plant = plant_cfg or cfg
+    ctl = rti_controller(cfg, oracle, horizon)
+    n = ctl.horizon
+    if path not in ("auto", "c", "python"):
+        raise ValueError(f"path = {path!r} is invalid: must be 'auto', 'c' or 'python'")
+    if path == "c" and ctl.so is None:
+        raise RuntimeError("the C path needs a C compiler (and rti.codegen = true)")
+    use_c = ctl.so is not None and path != "python"
+    steps = profile.steps
+    d_true = disturbance(profile, plant.drive)
+    d_ctl = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) \
+        if oracle else d_true
+    f_plant = closed_loop_function(plant)
+    eta = np.zeros((steps + 1, NX))
+    eta[0] = np.asarray(eta0, dtype=float).reshape(NX)
+    u = np.zeros((steps, NU))
+    ok = np.zeros(steps, dtype=bool)
+    step_time = np.zeros(steps)
+    mem = np.asarray(ctl.init(eta[0], ctl.d_in(d_ctl, 0))).ravel()
+    n_py = min(cfg.rti.python_steps, steps) if use_c else 0
+    step_time_py = np.zeros(n_py)
+    if use_c:
+        cf = codegen.CFunction(ctl.step, ctl.so)
+        cf.inputs[2][:] = mem
+    for t in range(steps):
+        d_in = ctl.d_in(d_ctl, t)
+        if use_c:
+            if t < n_py:
+                t0 = time.perf_counter()
+                u_py, _, _ = ctl.step(eta[t], d_in, cf.inputs[2])
+                step_time_py[t] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            cf.inputs[0][:] = eta[t]
+            cf.inputs[1][:] = d_in
+            cf()
+            u[t] = cf.outputs[0]
+            ok[t] = cf.outputs[2][0] > 0.5
+            cf.swap(2, 1)
+            step_time[t] = time.perf_counter() - t0
+            if t < n_py and not np.allclose(np.asarray(u_py).ravel(), u[t], rtol=0.0, atol=1e-9):
+                raise RuntimeError(f"mpc-rti: the C and Python paths differ at step {t}: "
+                                   f"{u[t]} vs {np.asarray(u_py).ravel()}")
+        else:
+            t0 = time.perf_counter()
+            u_t, mem_dm, ok_t = ctl.step(eta[t], d_in, mem)
+            mem = mem_dm
+            u[t] = np.asarray(u_t).ravel()
+            ok[t] = float(ok_t[0]) > 0.5
+            step_time[t] = time.perf_counter() - t0
+        eta[t + 1] = np.asarray(f_plant(eta[t], u[t], d_true[t])).ravel()
+    signals = np.asarray(signals_function(plant).map(steps)(eta[:-1].T, u.T, d_true.T)).T
+    out = {"eta": eta, "u": u, "d": d_true, "signals": signals, "step_time": step_time, "solver_success": ok,
+           "c_path": np.array(use_c)}
+    if use_c:
+        out["step_time_py"] = step_time_py
+    return out
+
+
+def run_mpc_rti(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+                **_: Any) -> dict[str, np.ndarray]:
+    """Causal RTI NMPC (measured grid-voltage phasor held in its rotating frame); see :func:`mpc_rti_rollout`."""
+    return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg)
+
+
+def run_mpc_rti_oracle(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+                       **_: Any) -> dict[str, np.ndarray]:
+    """Oracle RTI NMPC (knows the future grid voltage); see :func:`mpc_rti_rollout`."""
+    return mpc_rti_rollout(cfg, profile, eta0, oracle=True, plant_cfg=plant_cfg)

@@ -1,0 +1,59 @@
+"""Real-time-iteration NMPC: C and Python paths agree, the QP fallback, and the first fault of the test profile."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from ocp import codegen
+from ocp.metrics import trajectory_metrics
+from ocp.mpc_rti import mpc_rti_rollout, rti_controller
+from ocp.params import ConfigError, RtiParams
+from ocp.scenarios import phase_drop
+
+needs_cc = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler: the Python path runs instead")
+
+
+def test_rti_settings_are_checked():
+    with pytest.raises(ConfigError, match="rti.qp_solver"):
+        RtiParams(qp_solver="clarabel")
+    with pytest.raises(ConfigError, match="rti.codegen"):
+        RtiParams(codegen=1)
+
+
+@needs_cc
+@pytest.mark.parametrize("oracle", [False, True])
+def test_c_and_python_paths_give_the_same_u_over_a_fault(cfg, eta0, oracle):
+    prof = phase_drop(400, 100, 300, 0.8)
+    c = mpc_rti_rollout(cfg, prof, eta0, oracle=oracle, path="c")
+    py = mpc_rti_rollout(cfg, prof, eta0, oracle=oracle, path="python")
+    assert bool(c["c_path"]) and not bool(py["c_path"])
+    assert np.abs(c["u"]).max() > 0.05  # it acts
+    assert np.abs(c["u"] - py["u"]).max() <= 1e-9
+    assert np.array_equal(c["solver_success"], py["solver_success"]) and c["solver_success"].mean() > 0.99
+    assert c["step_time_py"].shape == (cfg.rti.python_steps,)
+
+
+def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
+    ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
+    d = np.array([0.0, 3150.0, 0.0])
+    mem = ctl.init(eta0, d)
+    u, _, ok = ctl.step(eta0, d, mem)
+    assert float(ok[0]) == 1.0
+    bad = eta0.copy()
+    bad[1] = np.nan  # a measurement the QP cannot use
+    u, _, ok = ctl.step(bad, d, mem)
+    assert float(ok[0]) == 0.0 and np.all(np.asarray(u) == 0.0)
+
+
+@needs_cc
+def test_first_fault_of_the_test_profile(cfg, eta0):
+    """The acceptance figures of quality (not of time): v_dc >= 4930 V, |i_g| > i_max at most 14 ms."""
+    from compare.scenarios import family
+
+    sc = family(cfg, "test_first")[0]
+    tr = mpc_rti_rollout(cfg, sc.profile, eta0, oracle=False)
+    m = trajectory_metrics(tr, cfg)
+    assert m["v_dc_min"] >= 4930.0
+    assert m["time_above_i_max"] <= 0.014
+    assert (~tr["solver_success"]).sum() <= 0.01 * tr["u"].shape[0]
