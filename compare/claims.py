@@ -28,6 +28,8 @@ __all__ = ["PAPER_CONTROLLER", "Claim", "ClaimDef", "Evidence", "gather", "CLAIM
 
 #: the controller the paper's claims are about
 PAPER_CONTROLLER = "rpb"
+#: the real-time NMPC, and the scenario on which its computation time is judged
+REALTIME_NMPC, REALTIME_SCENARIO = "mpc-rti", "test_first"
 Trajs = dict[str, dict[str, np.ndarray]]
 Metrics = dict[str, float]
 
@@ -57,6 +59,8 @@ class Evidence:
     spectrum_base, spectrum_rpb : :func:`compare.metrics.current_spectrum` over the first fault
     onset_mg : max abs(m_g) of rPB and of the base in the first two grid periods of fault 1, the base's
         mean there and in the grid period before
+    realtime : the metrics of :data:`REALTIME_NMPC` and of rPB on :data:`REALTIME_SCENARIO` (records),
+        ``{"nmpc": ..., "rpb": ...}``, with ``path`` the evaluation path the NMPC's times are of
     """
 
     cfg: Config
@@ -71,11 +75,12 @@ class Evidence:
     spectrum_base: Metrics | None = None
     spectrum_rpb: Metrics | None = None
     onset_mg: tuple[float, float, float, float] | None = None
+    realtime: dict[str, Any] | None = None
 
 
 def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
     """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
-    ev = Evidence(cfg, profile, records)
+    ev = Evidence(cfg, profile, records, realtime=_realtime(records))
     base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
     f1, f2 = profile.faults[0], profile.faults[1]
     win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
@@ -100,6 +105,29 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
             onset_mg=(float(mr[onset].max()), float(mb[onset].max()), float(mb[onset].mean()),
                       float(mb[pre].mean())))
     return ev
+
+
+def _realtime(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The real-time NMPC's and rPB's metrics on the scenario where the NMPC's time is judged, or None."""
+    found = {r["controller"]: r["metrics"] for r in records
+             if r.get("scenario") == REALTIME_SCENARIO and "metrics" in r}
+    nmpc, rpb = found.get(REALTIME_NMPC), found.get(PAPER_CONTROLLER)
+    if nmpc is None or rpb is None:
+        return None
+    key = "step_time_c" if "step_time_c_p95" in nmpc else "step_time"
+    return {"nmpc": nmpc, "rpb": rpb, "key": key, "path": "generated C" if key == "step_time_c" else "Python"}
+
+
+def _rt_meets(ev: Evidence) -> bool:
+    return ev.realtime["nmpc"][f"{ev.realtime['key']}_p95"] < ev.cfg.drive.h
+
+
+def _rt_text(ev: Evidence) -> str:
+    rt, h = ev.realtime, ev.cfg.drive.h
+    m, k = rt["nmpc"], rt["key"]
+    return (f"{REALTIME_NMPC} ({rt['path']}, {REALTIME_SCENARIO}): p95 {1e6 * m[f'{k}_p95']:.0f} us "
+            f"({m[f'{k}_p95'] / h:.2f} h; median {1e6 * m[f'{k}_median']:.0f} us), v_dc min {m['v_dc_min']:.1f} V, "
+            f"{1e3 * m['time_above_i_max']:.1f} ms above i_max; rPB v_dc min {rt['rpb']['v_dc_min']:.1f} V")
 
 
 @dataclass(frozen=True)
@@ -186,6 +214,11 @@ CLAIMS: tuple[ClaimDef, ...] = (
                         f"{ev.onset_mg[3]:.4f} before",
              lambda ev: ev.onset_mg[0] >= (1 - 1e-6) * ev.cfg.drive.m_max and ev.onset_mg[1] < ev.cfg.drive.m_max
              and ev.onset_mg[2] < ev.onset_mg[3]),
+    ClaimDef("an NMPC meets the 250 us period on this machine (here: p95 per-step time below h on the first "
+             "fault of the test profile)", ("realtime",), _rt_text, _rt_meets),
+    ClaimDef("MPC is computationally impractical for this drive (the paper's argument for rPB; here: no NMPC "
+             "both meets the period and keeps v_dc min at least as high as rPB)", ("realtime",), _rt_text,
+             lambda ev: not (_rt_meets(ev) and ev.realtime["nmpc"]["v_dc_min"] >= ev.realtime["rpb"]["v_dc_min"])),
 )
 
 

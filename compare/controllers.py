@@ -168,3 +168,6 @@ register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color",
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
                     costly=True))
 register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), costly=True, role="bound"))
+register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),)))
+register(Controller("mpc-rti-oracle", "ocp.mpc_rti:run_mpc_rti_oracle", "NMPC (RTI, oracle)",
+                    (("color", "tab:brown"),)))

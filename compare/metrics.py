@@ -156,7 +156,8 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     the spectrum keys of :func:`current_spectrum`, the residual keys of :func:`residual`
     and the keys of :func:`ocp.metrics.step_time_summary` of each series of
     :data:`ocp.metrics.STEP_TIME_KEYS` the trajectory has; ``solver_fail_frac``, the share of
-    steps whose online solve failed, where the trajectory has ``solver_success`` (T,).
+    steps whose online solve failed, and ``solver_failures``, their number, where the trajectory
+    has ``solver_success`` (T,).
     Keys that do not apply are left out.
     """
     p = cfg.drive
@@ -173,4 +174,5 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
             out.update(step_time_summary(traj[key], p.h, key))
     if "solver_success" in traj:  # online optimisers (MPC) report each step's solve
         out["solver_fail_frac"] = float(1.0 - np.mean(traj["solver_success"]))
+        out["solver_failures"] = int(np.sum(~np.asarray(traj["solver_success"], dtype=bool)))
     return out

@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ocp import codegen
 from ocp.atomic import atomic_write
 from ocp.jsonio import dumps
 from ocp.params import Config
@@ -131,19 +132,41 @@ def _family_summary(records: list[dict[str, Any]]) -> str:
                       "residual v_dc at T max [V]"], rows)
 
 
+#: the computation-time series of a record, by path: (metric prefix, path label); a run with neither
+#: ``step_time_py`` nor ``step_time_c`` ran on the Python path only (its ``step_time``)
+TIME_PATHS = (("step_time_py", "Python (CasADi)"), ("step_time_c", "generated C"))
+
+
+def _paths(m: dict[str, float]) -> list[tuple[str, str]]:
+    def has(k: str) -> bool:
+        return math.isfinite(m.get(f"{k}_median", math.nan))
+
+    if any(has(k) for k, _ in TIME_PATHS):
+        return [(k, lab) for k, lab in TIME_PATHS if has(k)]
+    return [("step_time", TIME_PATHS[0][1])] if has("step_time") else []
+
+
 def _step_times(records: list[dict[str, Any]], h: float) -> str:
+    """Per controller and path: median, p95 and worst per-step time beside the quality on the same runs."""
     rows = []
     for c in _controllers(records):
-        rs = [r for r in _by(records, controller=c) if math.isfinite(r["metrics"].get("step_time_median", math.nan))]
-        if not rs:
-            continue
-        med = float(np.median([r["metrics"]["step_time_median"] for r in rs]))
-        p95 = float(np.max([r["metrics"]["step_time_p95"] for r in rs]))
-        rows.append([c, len(rs), 1e6 * med, 1e6 * p95, med / h, p95 / h])
+        rs = [r for r in _by(records, controller=c) if "metrics" in r and _paths(r["metrics"])]
+        for key, label in dict.fromkeys(p for r in rs for p in _paths(r["metrics"])):
+            timed = [r for r in rs if (key, label) in _paths(r["metrics"])]
+            m = {k: np.array([r["metrics"].get(k, math.nan) for r in timed], dtype=float)
+                 for k in (f"{key}_median", f"{key}_p95", f"{key}_max", "v_dc_min", "time_outside_band",
+                           "time_above_i_max", "cost", "solver_failures")}
+            p95 = _nan(np.nanmax, m[f"{key}_p95"])
+            rows.append([c, label, len(timed), 1e6 * _nan(np.nanmedian, m[f"{key}_median"]), 1e6 * p95,
+                         1e6 * _nan(np.nanmax, m[f"{key}_max"]), p95 / h, _nan(np.nanmin, m["v_dc_min"]),
+                         1e3 * _nan(np.nanmax, m["time_outside_band"]), 1e3 * _nan(np.nanmax, m["time_above_i_max"]),
+                         _nan(np.nanmean, m["cost"]),
+                         int(np.nansum(m["solver_failures"])) if np.isfinite(m["solver_failures"]).any() else "-"])
     if not rows:
         return "No controller of this run reports a computation time per step."
-    return _md_table(["controller", "runs", "median [us]", "p95, worst run [us]", "median / h",
-                      "p95 / h"], rows)
+    return _md_table(["controller", "path", "runs", "median [us]", "p95, worst run [us]", "worst step [us]",
+                      "p95 / h", "v_dc min [V]", "outside band max [ms]", "> i_max max [ms]", "cost mean",
+                      "failed online solves"], rows)
 
 
 def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
@@ -266,8 +289,16 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "
            "2 kHz.\n", _spectrum_table(records, "test"), "",
            "## Computation time per control step\n",
-           f"h = {1e6 * cfg.drive.h:.0f} us. Measured in the suite's worker processes, which share the "
-           "machine's cores with each other, so these are upper estimates.\n",
+           f"h = {1e6 * cfg.drive.h:.0f} us. Per controller and evaluation path: the median of the runs' "
+           "median step times, the largest p95 of a run and the worst single step, beside the quality of "
+           "the same runs (v_dc min over them, the largest times outside the band and above i_max, the mean "
+           "cost, the steps where an online solver failed and the controller fell back to u = 0). The Python "
+           "path of mpc-rti is timed on its first steps of each run only (`rti.python_steps`). Measured in the "
+           "suite's worker processes, which share the machine's cores with each other, so these are upper "
+           "estimates; `benchmarks/controllers.py` measures them one process at a time, and in a C program "
+           "without Python in the loop.\n",
+           *([] if codegen.compiler() is not None else
+             ["**No C compiler was found: the generated-C paths did not run (Python paths only).**\n"]),
            _step_times(records, cfg.drive.h), ""]
     md += _bound_section(records)
     md += ["## Figures\n"]

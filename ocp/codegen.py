@@ -81,7 +81,9 @@ def _build(code: str, name: str, kind: str, libs: Sequence[str], link: Sequence[
     folder.mkdir(parents=True, exist_ok=True)
     src = folder / f"{name}.c"
     src.write_text(code)
-    tmp = Path(tempfile.mkstemp(dir=folder, prefix=".build-")[1])
+    fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=".build-")
+    os.close(fd)
+    tmp = Path(tmp_name)
     cmd = [cc, *flags, f"-I{inc}", str(src), *link, "-o", str(tmp)]
     if libs:
         cmd += [f"-L{libdir}", f"-Wl,-rpath,{libdir}", *[f"-l{lib}" for lib in libs]]

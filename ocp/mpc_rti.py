@@ -40,7 +40,11 @@ phase is one QP solve and a matrix-vector product.
 Fallback: a QP whose solution is not finite or violates its own constraints
 (beyond 1e-4, per unit) counts as failed; the step applies ``u = 0`` (the base
 controller) and the next guess is the base controller's rollout (cold start).
-``solver_success`` records each step.
+The same fallback applies while the measured ``|i_g|`` exceeds ``rti.trust_i i_max``: far
+outside the region where the linearisation of the last step holds, the PI cascade's current
+loop takes over until the current is back (a guard against the divergence of a single
+Gauss-Newton iteration per step on deep, unbalanced faults). ``solver_success`` records each
+step (False: fallback).
 
 Prediction of the disturbance: **causal** (``mpc-rti``) holds the measured
 grid-voltage phasor rotating at the nominal frequency and the load torque, as
@@ -297,7 +301,8 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     x = sol["x"]
     ax = ca.mtimes(q["A"], x)
     viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
-    ok = viol <= _FEAS_TOL  # false for NaN too
+    i_meas = ca.sqrt(eta[2] ** 2 + eta[3] ** 2) / cfg.drive.i_max
+    ok = ca.logic_and(viol <= _FEAS_TOL, i_meas <= cfg.rti.trust_i)  # false for NaN too
     du = ca.reshape(x[:NU * n], NU, n)
     u_new = q["U"] + du
     u_out = ca.if_else(ok, u_new[:, 0], ca.DM.zeros(NU))
@@ -339,8 +344,9 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     -------
     The trajectory dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,) s (the path
     used), ``solver_success`` (T,) bool (False: QP failed, ``u = 0`` applied), ``c_path`` (bool, 0-d)
-    and, on the C path, ``step_time_py`` (K,) s of the Python path on the first
-    ``rti.python_steps`` steps (same inputs, checked to give the same ``u`` to 1e-9).
+    and, on the C path, ``step_time_c`` (the same as ``step_time``) and ``step_time_py`` (K,) s of the
+    Python path on the first ``rti.python_steps`` steps (same inputs, checked to give the same ``u``
+    to 1e-9).
     """
     from .closed_loop import closed_loop_function
 
@@ -388,17 +394,19 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
                                    f"{u[t]} vs {np.asarray(u_py).ravel()}")
         else:
             t0 = time.perf_counter()
-            u_t, mem_dm, ok_t = ctl.step(eta[t], d_in, mem)
-            mem = mem_dm
-            u[t] = np.asarray(u_t).ravel()
-            ok[t] = float(ok_t[0]) > 0.5
+            try:
+                u_t, mem, ok_t = ctl.step(eta[t], d_in, mem)
+                u[t] = np.asarray(u_t).ravel()
+                ok[t] = float(ok_t[0]) > 0.5
+            except RuntimeError:  # the QP plugin refused its data (e.g. NaN): fallback and cold start
+                mem = ctl.init(eta[t], d_in)
             step_time[t] = time.perf_counter() - t0
         eta[t + 1] = np.asarray(f_plant(eta[t], u[t], d_true[t])).ravel()
     signals = np.asarray(signals_function(plant).map(steps)(eta[:-1].T, u.T, d_true.T)).T
     out = {"eta": eta, "u": u, "d": d_true, "signals": signals, "step_time": step_time, "solver_success": ok,
            "c_path": np.array(use_c)}
     if use_c:
-        out["step_time_py"] = step_time_py
+        out.update(step_time_c=step_time, step_time_py=step_time_py)
     return out
 
 

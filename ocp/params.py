@@ -373,10 +373,12 @@ class RtiParams(_Section):
     horizon: int = _f(10, "posint", "prediction steps (multiple shooting)")
     qp_solver: str = _f("daqp", "str", "solver of the condensed QP: " + ", ".join(RTI_QP_SOLVERS))
     u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")
-    levenberg: float = _f(1e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
+    levenberg: float = _f(3e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
                           "Gauss-Newton Hessian (the change of u per iteration)")
     i_limit: float = _f(0.98, "pos", "|i_g| limit of the QP, per unit of i_max (linearised; slack-softened)")
     i_penalty: float = _f(100.0, "nonneg", "L1 weight of the |i_g| slack (exact penalty) on top of loss.alpha_i")
+    trust_i: float = _f(1.2, "pos", "measured |i_g| above trust_i i_max: fallback to u = 0 (the base controller) "
+                        "and a cold start, until it is back below")
     u_max: float = _f(10.0, "pos", "bound on |u| components (wide: after a deep fault u cancels the wound-up "
                       "m_b of the cascade, beyond 1)")
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")

@@ -187,7 +187,8 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
     call of :func:`controller_function` (REN, MLP and internal model; CasADi
     SX virtual machine, call overhead included) at each step, timed one call
     at a time on the states of this trajectory; with a C compiler also
-    ``step_time_c`` (T,), the same calls of the generated C (:func:`controller_c`).
+    ``step_time_c`` (T,), the same calls of the generated C (:func:`controller_c`), and
+    ``step_time_py``, the same as ``step_time``.
     """
     plant = plant_cfg or cfg
     if model is None:
@@ -205,9 +206,9 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
     u = np.asarray(u).T
     eta = z[:, :10]
     signals = np.asarray(signals_function(plant).map(T)(eta[:-1].T, u.T, d.T)).T
-    out = {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma,
-           "step_time": _step_times(controller_function(model, cfg), z, inp, n)}
+    step_time = _step_times(controller_function(model, cfg), z, inp, n)
+    out = {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma, "step_time": step_time}
     cf = controller_c(model, cfg)
     if cf is not None:
-        out["step_time_c"] = _step_times_c(cf, z, inp, n)
+        out.update(step_time_py=step_time, step_time_c=_step_times_c(cf, z, inp, n))
     return out

@@ -40,10 +40,13 @@ def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     mem = ctl.init(eta0, d)
     u, _, ok = ctl.step(eta0, d, mem)
     assert float(ok[0]) == 1.0
-    bad = eta0.copy()
-    bad[1] = np.nan  # a measurement the QP cannot use
-    u, _, ok = ctl.step(bad, d, mem)
+    far = eta0.copy()
+    far[2] = 1.01 * cfg.rti.trust_i * cfg.drive.i_max  # outside the trusted region
+    u, mem_next, ok = ctl.step(far, d, mem)
     assert float(ok[0]) == 0.0 and np.all(np.asarray(u) == 0.0)
+    # from the cold start it prepared, the next step with a measurement in range succeeds again
+    _, _, ok = ctl.step(eta0, d, mem_next)
+    assert float(ok[0]) == 1.0
 
 
 @needs_cc
