@@ -16,9 +16,11 @@ Model: the closed loop :func:`ocp.closed_loop.step` (plant + PI cascade, the
 exact ``fmin``/``fmax`` clamps) over the rPB offset ``u``, in the per-unit
 states of :func:`ocp.nlp.state_scale`, multiple shooting over ``rti.horizon``
 steps: ``z_{k+1} = F(z_k, u_k, d_k)``. Loss: the spec loss of :mod:`ocp.loss`
-in slack form, as :mod:`ocp.nlp` writes it (``alpha_nom (v-1)^2 + alpha_v
-(s_lo^2 + s_hi^2) + alpha_i s_i^2``, ``1 - band <= v + s_lo - s_hi <= 1 +
-band``), plus ``rti.u_weight |u_k|^2``. Its Gauss-Newton Hessian is exact in
+in slack form (``alpha_nom (v-1)^2 + alpha_v s_v^2 + alpha_i s_i^2`` with
+``1 - band <= v + s_v <= 1 + band``, ``s_v`` free, and ``|i_g| / i_max - s_i
+<= rti.i_limit`` (below), ``s_i >= 0``; at the optimum ``s_v^2`` is the squared band violation,
+below or above, as :mod:`ocp.nlp`'s two slacks give it, with one QP variable
+fewer per step), plus ``rti.u_weight |u_k|^2``. Its Gauss-Newton Hessian is exact in
 the outputs (the loss is quadratic in ``v`` and the slacks).
 
 Constraints, linearised along the guess: ``|m_b + u| <= m_max`` (the
@@ -31,7 +33,7 @@ prediction.
 
 Condensing: the state deviations are eliminated,
 ``dz_k = Phi_k dz_0 + Gamma_k du + c_k`` (``c_k`` carries the shooting
-defects), leaving a dense QP in ``[du (2N), s (3N)]`` with ``3N`` rows, solved
+defects), leaving a dense QP in ``[du (2N), s (2N)]`` with ``3N`` rows, solved
 by ``rti.qp_solver`` (default ``daqp``, a dual active-set solver for dense QPs;
 the others of :data:`ocp.params.RTI_QP_SOLVERS` work too). The initial-state
 deviation enters the gradient and the row bounds linearly, so the feedback
@@ -76,14 +78,14 @@ import numpy as np
 from . import codegen
 from .backends import CASADI
 from .closed_loop import SIGNALS, signals_function, step
-from .nlp import state_scale
+from .per_unit import state_scale
 from .params import Config
 from .pi_cascade import norm2
 from .scenarios import Profile, disturbance
 
 __all__ = ["RtiController", "rti_controller", "mpc_rti_rollout", "run_mpc_rti", "run_mpc_rti_oracle"]
 
-NX, NU, NS = 10, 2, 3
+NX, NU, NS = 10, 2, 2
 _K_MRAW = SIGNALS.index("m_norm_raw")
 #: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
 _BIG = 1e3
@@ -105,6 +107,16 @@ def _stage(cfg: Config) -> ca.Function:
     m = sig[_K_MRAW] / cfg.drive.m_max
     return ca.Function("rti_stage", [z, u, d],
                        [zn, ca.jacobian(zn, z), ca.jacobian(zn, u), m, ca.jacobian(m, z), ca.jacobian(m, u)])
+
+
+@lru_cache(maxsize=8)
+def _next(cfg: Config) -> ca.Function:
+    """SX ``next(z, u, d) -> z_next`` in per-unit states (the first output of :func:`_stage` alone)."""
+    sc = state_scale(cfg)
+    z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
+    eta = z * ca.DM(sc)
+    nxt, _ = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
+    return ca.Function("rti_next", [z, u, d], [ca.vertcat(*nxt) / ca.DM(sc)])
 
 
 @lru_cache(maxsize=8)
@@ -191,19 +203,19 @@ def _prepare(cfg: Config, lay: _Layout, Z: ca.MX, U: ca.MX, D: ca.MX) -> dict[st
         rows_u += [sc1 * gam[1, :], i_row[0], m_row[0]]
         rows_x += [sc1 * phi[1, :], i_row[1], m_row[1]]
         rows_b += [v_bar + sc1 * c[1], i_row[2], m_row[2]]
-    # slack columns: per stage [s_lo, s_hi, s_i]; rows per stage [v + s_lo - s_hi, i - s_i, m]
+    # slack columns: per stage [s_v, s_i]; rows per stage [v + s_v, i - s_i, m]
     a_s = ca.DM.zeros(lay.nc, NS * n)
     for k in range(n):
-        a_s[3 * k, 3 * k], a_s[3 * k, 3 * k + 1], a_s[3 * k + 1, 3 * k + 2] = 1.0, -1.0, -1.0
+        a_s[3 * k, NS * k], a_s[3 * k + 1, NS * k + 1] = 1.0, -1.0
     A_qp = ca.horzcat(ca.vertcat(*rows_u), ca.sparsify(a_s))
     # Gauss-Newton Hessian and gradient (the QP minimises 1/2 x'Hx + g'x)
     sq = np.sqrt(w.alpha_nom)
     Ru, Rx, R0 = sq * ca.vertcat(*rv_u), sq * ca.vertcat(*rv_x), sq * (ca.vertcat(*rv_b) - 1.0)
     u_vec = ca.vec(U)
     h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * ca.MX.eye(NU * n))
-    h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_v, 2 * w.alpha_i], n)))
+    h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_i], n)))
     H = ca.diagcat(h_uu, ca.sparsify(h_ss))
-    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * u_vec), ca.DM(np.tile([0.0, 0.0, r.i_penalty], n)))
+    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * u_vec), ca.DM(np.tile([0.0, r.i_penalty], n)))
     Gx = ca.vertcat(2 * ca.mtimes(Ru.T, Rx), ca.MX(NS * n, NX))
     return {"Z": Z, "U": U, "H": H, "g0": g0, "Gx": Gx, "A": A_qp, "b0": ca.vertcat(*rows_b),
             "Ax": ca.vertcat(*rows_x), "Phi": ca.vertcat(*phis), "Gam": ca.vertcat(*gams), "c": ca.vertcat(*cs)}
@@ -229,8 +241,8 @@ def _bounds(cfg: Config, lay: _Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, c
     lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
     ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, 1.0], n))
     u_vec = ca.vec(U)
-    lbx = ca.vertcat(-r.u_max - u_vec, ca.DM.zeros(NS * n))
-    ubx = ca.vertcat(r.u_max - u_vec, ca.DM.ones(NS * n) * _BIG)
+    lbx = ca.vertcat(-r.u_max - u_vec, ca.DM(np.tile([-_BIG, 0.0], n)))
+    ubx = ca.vertcat(r.u_max - u_vec, ca.DM(np.tile([_BIG, _BIG], n)))
     return lb, ub, lbx, ubx
 
 
@@ -280,14 +292,14 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else 3)
     mem = ca.MX.sym("mem", lay.size)
     D = ca.reshape(d_in, 3, n + 1) if oracle else _held(cfg, d_in, n + 1)
-    stage = _stage(cfg)
+    nxt = _next(cfg)
     z0 = eta / sc
 
     def cold(z_start: ca.MX) -> tuple[ca.MX, ca.MX]:
         """Base-controller rollout over D[:, 0..N]: (N + 2) states."""
         zs = [z_start]
         for k in range(n + 1):
-            zs.append(stage(zs[-1], ca.DM.zeros(NU), D[:, k])[0])
+            zs.append(nxt(zs[-1], ca.DM.zeros(NU), D[:, k]))
         return ca.horzcat(*zs), ca.MX(NU, n)
 
     # feedback
@@ -309,11 +321,11 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
     z_new = q["Z"] + ca.horzcat(dz0, ca.reshape(dz, NX, n))
     # shift (warm start) or cold start, then the preparation of the next step
-    z_tail = stage(z_new[:, n], u_new[:, n - 1], D[:, n])[0]
+    z_tail = nxt(z_new[:, n], u_new[:, n - 1], D[:, n])
     z_warm = ca.horzcat(z_new[:, 1:], z_tail)
     u_warm = ca.horzcat(u_new[:, 1:], u_new[:, n - 1])
     z_cold, u_cold = cold(z0)
-    z_next = ca.if_else(ok, z_warm, z_cold[:, 1:])
+    z_next = ca.if_else(ok, z_warm, z_cold[:, 1:], True)  # short-circuit: the rollout only on a fallback
     u_next = ca.if_else(ok, u_warm, u_cold)
     mem_next = lay.join(_prepare(cfg, lay, z_next, u_next, D[:, 1:]))
     step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol)], ["eta", "d_in", "mem"],
