@@ -23,8 +23,9 @@ below or above, as :mod:`ocp.nlp`'s two slacks give it, with one QP variable
 fewer per step), plus ``rti.u_weight |u_k|^2``. Its Gauss-Newton Hessian is exact in
 the outputs (the loss is quadratic in ``v`` and the slacks).
 
-Constraints, linearised along the guess: ``|m_b + u| <= m_max`` (the
-saturation stays inactive, as in the closed-loop NLP), ``|u_j| <= rti.u_max``,
+Constraints, linearised along the guess: ``|m_b + u| <= rti.m_limit m_max`` (the
+saturation stays inactive, as in the closed-loop NLP; the margin absorbs the error of the
+linearised norm), ``|u_j| <= rti.u_max``,
 and the current limit as a constraint ``|i_g| / i_max - s_i <= rti.i_limit``
 whose slack costs the spec's ``alpha_i s_i^2`` plus an exact L1 penalty
 ``rti.i_penalty s_i``: the limit holds whenever the QP can keep it, with a
@@ -35,7 +36,10 @@ Condensing: the state deviations are eliminated,
 ``dz_k = Phi_k dz_0 + Gamma_k du + c_k`` (``c_k`` carries the shooting
 defects), leaving a dense QP in ``[du (2N), s (2N)]`` with ``3N`` rows, solved
 by ``rti.qp_solver`` (default ``daqp``, a dual active-set solver for dense QPs;
-the others of :data:`ocp.params.RTI_QP_SOLVERS` work too). The initial-state
+the others of :data:`ocp.params.RTI_QP_SOLVERS` work too, those of
+:data:`NO_CODEGEN` on the Python path only; on a 500-step phase loss, loaded
+machine: daqp 114 us per step in C, osqp ~1 ms and 7 % failed QPs at its default
+accuracy, qrqp ~20 ms, qpoases 0.4-0.6 ms on the Python path). The initial-state
 deviation enters the gradient and the row bounds linearly, so the feedback
 phase is one QP solve and a matrix-vector product.
 
@@ -91,9 +95,10 @@ _K_MRAW = SIGNALS.index("m_norm_raw")
 _BIG = 1e3
 #: largest constraint violation of an accepted QP solution (per unit)
 _FEAS_TOL = 1e-4
+#: QP solvers whose CasADi interface cannot be code generated: they run on the Python path
+NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs")
 #: shared libraries of the CasADi wheel a generated QP call links against
-_LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qpoases": ("casadi_conic_qpoases",),
-         "proxqp": ("casadi_conic_proxqp",), "piqp": ("casadi_conic_piqp",), "qrqp": (), "highs": ("highs",)}
+_LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": ()}
 
 
 @lru_cache(maxsize=8)
@@ -225,13 +230,12 @@ def _qp_solver(cfg: Config, lay: _Layout) -> ca.Function:
     r = cfg.rti
     h_sp = ca.Sparsity.dense(lay.nv, lay.nv)
     a_sp = ca.Sparsity.dense(lay.nc, lay.nv)
-    opts: dict[str, Any] = {"error_on_fail": False}
-    if r.qp_solver in ("qpoases",):
-        opts["printLevel"] = "none"
-    if r.qp_solver in ("osqp",):
-        opts["osqp"] = {"verbose": False}
-    if r.qp_solver in ("highs",):
-        opts["highs"] = {"output_flag": False}
+    quiet: dict[str, dict[str, Any]] = {
+        "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}},
+        "highs": {"highs": {"output_flag": False}}, "proxqp": {"proxqp": {"verbose": False}},
+        "piqp": {"piqp": {"verbose": False}},
+        "qrqp": {"print_iter": False, "print_header": False, "print_info": False}}
+    opts: dict[str, Any] = {"error_on_fail": False, **quiet.get(r.qp_solver, {})}
     return ca.conic("rti_qp", r.qp_solver, {"h": h_sp, "a": a_sp}, opts)
 
 
@@ -239,7 +243,7 @@ def _bounds(cfg: Config, lay: _Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, c
     """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``."""
     p, r, n = cfg.drive, cfg.rti, lay.n
     lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
-    ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, 1.0], n))
+    ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, r.m_limit], n))
     u_vec = ca.vec(U)
     lbx = ca.vertcat(-r.u_max - u_vec, ca.DM(np.tile([-_BIG, 0.0], n)))
     ubx = ca.vertcat(r.u_max - u_vec, ca.DM(np.tile([_BIG, _BIG], n)))
@@ -334,7 +338,8 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     init_fn = ca.Function("rti_init", [eta, d_in], [lay.join(_prepare(cfg, lay, z_init[:, :n + 1], u_init,
                                                                        D[:, :n]))], ["eta", "d_in"], ["mem"])
     libs = _LIBS.get(cfg.rti.qp_solver, ())
-    so = codegen.compile_function(step_fn, libs) if cfg.rti.codegen else None
+    so = codegen.compile_function(step_fn, libs) \
+        if cfg.rti.codegen and cfg.rti.qp_solver not in NO_CODEGEN else None
     return RtiController(cfg, n, oracle, step_fn, init_fn, lay.size, so, libs)
 
 
@@ -375,6 +380,14 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     d_ctl = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) \
         if oracle else d_true
     f_plant = closed_loop_function(plant)
+    plant_so = codegen.compile_function(f_plant) if use_c else None
+    if plant_so is not None:  # the plant in C too, so that Python's call overhead does not dominate the run
+        cp = codegen.CFunction(f_plant, plant_so)
+
+        def f_plant(eta_t: np.ndarray, u_t: np.ndarray, d_t: np.ndarray) -> np.ndarray:
+            cp.inputs[0][:], cp.inputs[1][:], cp.inputs[2][:] = eta_t, u_t, d_t
+            cp()
+            return cp.outputs[0]
     eta = np.zeros((steps + 1, NX))
     eta[0] = np.asarray(eta0, dtype=float).reshape(NX)
     u = np.zeros((steps, NU))
