@@ -60,3 +60,10 @@ def test_first_fault_of_the_test_profile(cfg, eta0):
     assert m["v_dc_min"] >= 4930.0
     assert m["time_above_i_max"] <= 0.014
     assert (~tr["solver_success"]).sum() <= 0.01 * tr["u"].shape[0]
+
+
+def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
+    monkeypatch.setattr(codegen, "compiler", lambda: None)
+    c = cfg.replace(rti=dataclasses.replace(cfg.rti, python_steps=7))  # a configuration not built before
+    tr = mpc_rti_rollout(c, phase_drop(60, 10, 50, 1.0), eta0, oracle=False)
+    assert not bool(tr["c_path"]) and "step_time_c" not in tr and tr["step_time"].shape == (60,)
