@@ -59,8 +59,9 @@ class Evidence:
     spectrum_base, spectrum_rpb : :func:`compare.metrics.current_spectrum` over the first fault
     onset_mg : max abs(m_g) of rPB and of the base in the first two grid periods of fault 1, the base's
         mean there and in the grid period before
-    realtime : the metrics of :data:`REALTIME_NMPC` and of rPB on :data:`REALTIME_SCENARIO` (records),
-        ``{"nmpc": ..., "rpb": ...}``, with ``path`` the evaluation path the NMPC's times are of
+    realtime : :data:`REALTIME_NMPC`'s per-step time (``p95``, ``median``, s; ``path`` it was measured on)
+        and quality (``v_dc_min``, ``time_above_i_max``) and rPB's ``rpb_v_dc_min`` on
+        :data:`REALTIME_SCENARIO`, from the records
     """
 
     cfg: Config
@@ -108,26 +109,30 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
 
 
 def _realtime(records: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """The real-time NMPC's and rPB's metrics on the scenario where the NMPC's time is judged, or None."""
+    """The real-time NMPC's per-step time and quality and rPB's v_dc min on :data:`REALTIME_SCENARIO`, or None.
+
+    The NMPC's times are those of its generated-C path where it has one (else its Python path).
+    """
     found = {r["controller"]: r["metrics"] for r in records
              if r.get("scenario") == REALTIME_SCENARIO and "metrics" in r}
     nmpc, rpb = found.get(REALTIME_NMPC), found.get(PAPER_CONTROLLER)
     if nmpc is None or rpb is None:
         return None
     key = "step_time_c" if "step_time_c_p95" in nmpc else "step_time"
-    return {"nmpc": nmpc, "rpb": rpb, "key": key, "path": "generated C" if key == "step_time_c" else "Python"}
-
-
-def _rt_meets(ev: Evidence) -> bool:
-    return ev.realtime["nmpc"][f"{ev.realtime['key']}_p95"] < ev.cfg.drive.h
+    if f"{key}_p95" not in nmpc:
+        return None
+    return {"p95": nmpc[f"{key}_p95"], "median": nmpc[f"{key}_median"], "v_dc_min": nmpc["v_dc_min"],
+            "time_above_i_max": nmpc["time_above_i_max"], "rpb_v_dc_min": rpb["v_dc_min"],
+            "path": "generated C" if key == "step_time_c" else "Python"}
 
 
 def _rt_text(ev: Evidence) -> str:
     rt, h = ev.realtime, ev.cfg.drive.h
-    m, k = rt["nmpc"], rt["key"]
-    return (f"{REALTIME_NMPC} ({rt['path']}, {REALTIME_SCENARIO}): p95 {1e6 * m[f'{k}_p95']:.0f} us "
-            f"({m[f'{k}_p95'] / h:.2f} h; median {1e6 * m[f'{k}_median']:.0f} us), v_dc min {m['v_dc_min']:.1f} V, "
-            f"{1e3 * m['time_above_i_max']:.1f} ms above i_max; rPB v_dc min {rt['rpb']['v_dc_min']:.1f} V")
+    meets = "meets" if rt["p95"] < h else "does not meet"
+    return (f"an NMPC {meets} the {1e6 * h:.0f} us period on this machine: p95 {1e6 * rt['p95']:.0f} us, "
+            f"v_dc min {rt['v_dc_min']:.1f} V ({REALTIME_NMPC}, {rt['path']}, {REALTIME_SCENARIO}; median "
+            f"{1e6 * rt['median']:.0f} us, {1e3 * rt['time_above_i_max']:.1f} ms above i_max; rPB v_dc min "
+            f"{rt['rpb_v_dc_min']:.1f} V)")
 
 
 @dataclass(frozen=True)
@@ -214,11 +219,11 @@ CLAIMS: tuple[ClaimDef, ...] = (
                         f"{ev.onset_mg[3]:.4f} before",
              lambda ev: ev.onset_mg[0] >= (1 - 1e-6) * ev.cfg.drive.m_max and ev.onset_mg[1] < ev.cfg.drive.m_max
              and ev.onset_mg[2] < ev.onset_mg[3]),
-    ClaimDef("an NMPC meets the 250 us period on this machine (here: p95 per-step time below h on the first "
-             "fault of the test profile)", ("realtime",), _rt_text, _rt_meets),
     ClaimDef("MPC is computationally impractical for this drive (the paper's argument for rPB; here: no NMPC "
-             "both meets the period and keeps v_dc min at least as high as rPB)", ("realtime",), _rt_text,
-             lambda ev: not (_rt_meets(ev) and ev.realtime["nmpc"]["v_dc_min"] >= ev.realtime["rpb"]["v_dc_min"])),
+             "has a p95 per-step time below h on the first fault of the test profile while keeping v_dc min at "
+             "least as high as rPB)", ("realtime",), _rt_text,
+             lambda ev: not (ev.realtime["p95"] < ev.cfg.drive.h
+                             and ev.realtime["v_dc_min"] >= ev.realtime["rpb_v_dc_min"])),
 )
 
 

@@ -31,6 +31,8 @@ def holding() -> Evidence:
         spectrum_base=dict(_PEAKS),
         spectrum_rpb={**_PEAKS, "i_b_peak_550": 5.0, "i_b_peak_650": 6.0},
         onset_mg=(P.m_max, 0.6, 0.5, 0.55),
+        realtime={"p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
+                  "rpb_v_dc_min": 4851.0, "path": "generated C"},
     )
 
 
@@ -54,6 +56,7 @@ FLIPS = [
     ("reaches its limit with rPB", "onset_mg", 0, 0.99 * P.m_max),
     ("reaches its limit with rPB", "onset_mg", 1, P.m_max),
     ("reaches its limit with rPB", "onset_mg", 2, 0.6),
+    ("computationally impractical", "realtime", "p95", 0.9 * P.h),
 ]
 
 
@@ -83,7 +86,7 @@ def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: s
     assert [v for i, v in enumerate(verdicts) if i != k] == ["holds"] * (len(CLAIMS) - 1)
 
 
-@pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg"])
+@pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg", "realtime"])
 def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
     claims = check(dataclasses.replace(holding(), **{field: None}))
     for c, d in zip(claims, CLAIMS):
