@@ -55,3 +55,15 @@ def test_os_error_on_writing_is_one_line_naming_the_path(tmp_path, monkeypatch, 
     assert main(["simulate", "--profile", "balanced", "--steps", "10", "--out", str(tmp_path / "out")]) == 1
     err = capsys.readouterr().err
     assert err == f"afe simulate: error: cannot write {target}: No space left on device; finished results are kept\n"
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_ctrl_c_in_every_command_exits_130_keeping_results(command, tmp_path, monkeypatch, capsys):
+    argv, module, work = COMMANDS[command]
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(module, work, interrupted)
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 130
+    assert capsys.readouterr().err == f"afe {command}: interrupted; finished results are kept\n"
