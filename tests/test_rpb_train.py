@@ -137,15 +137,15 @@ def _toml(path: Path, data: dict) -> Path:
 
 
 def test_resume_without_epochs_continues_to_the_original_count(tiny, tmp_path, capsys, monkeypatch):
-    # a run started for 5 epochs (--epochs 5 over a config of 3) and killed after its second
+    # a run started for 2 epochs (--epochs 2 over a config of 3) and killed after its first
     real = train_mod.train
-    started = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, epochs=5))
-    real(started, tmp_path / "run", epochs=2, compile=False, progress=False)
+    started = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, epochs=2))
+    real(started, tmp_path / "run", epochs=1, compile=False, progress=False)
     monkeypatch.setattr(train_mod, "train", lambda *a, **kw: real(*a, **{**kw, "compile": False}))
     conf = _toml(tmp_path / "tiny.toml", TINY)
     assert main(["train", "--config", str(conf), "--out", str(tmp_path / "run"), "--resume", "--no-progress",
                  "--json"]) == 0
-    assert '"epochs": 5' in capsys.readouterr().out
+    assert '"epochs": 2' in capsys.readouterr().out
 
 
 def test_run_killed_before_its_first_checkpoint_says_how_to_restart(tmp_path, capsys):
