@@ -173,6 +173,9 @@ def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
     keys = [f"peak_{f}" for f in (50, 150, 250, 550, 650)] + ["thd"]
     rows = []
     for r in _by(records, scenario=scenario):
+        if "error" in r:
+            rows.append([r["controller"], "failed", *["-"] * len(keys)])
+            continue
         for ax, lab in (("i_a", "alpha"), ("i_b", "beta")):
             rows.append([r["controller"], lab, *[r["metrics"].get(f"{ax}_{k}", math.nan) for k in keys]])
     return _md_table(["controller", "axis", "50 Hz [A]", "150 Hz [A]", "250 Hz [A]", "550 Hz [A]",

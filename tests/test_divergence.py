@@ -9,7 +9,7 @@ import torch
 
 from afe.cli import main
 from afe.common import print_json
-from compare.report import _family_summary, _headline
+from compare.report import _family_summary, _headline, _spectrum_table
 from compare.scenarios import family
 from compare.suite import Task, _guarded_task, _runner_path
 from ocp.closed_loop import DivergedError, simulate
@@ -95,6 +95,7 @@ def test_suite_shows_a_diverged_run_as_failed():
     assert record["metrics"] == {}
     assert "| base | failed |" in _headline([record], sc.name, Config())
     assert "| heldout | base | 1 | 1 |" in _family_summary([record])
+    assert "| base | failed |" in _spectrum_table([record], sc.name)
 
 
 def test_json_output_is_strict(capsys):
