@@ -192,8 +192,8 @@ def _dask(fn: Callable[..., Any], tasks: Sequence[tuple], scheduler: Any, connec
                 done = set()
             for fut in done:
                 if fut.status == "error" and isinstance(fut.exception(), KilledWorker):
-                    yield futures[fut], Lost(f"KilledWorker: the Dask workers running it died "
-                                             f"({fut.exception()})")
+                    first = str(fut.exception()).split(". ")[0]  # the rest is Dask's general advice
+                    yield futures[fut], Lost(f"KilledWorker: the Dask workers running it died ({first})")
                 elif fut.status == "cancelled":
                     yield futures[fut], Lost("cancelled by the Dask scheduler")
                 else:
