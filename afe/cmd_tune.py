@@ -3,16 +3,23 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import warnings
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite
-from ocp.params import load_config, save_config
+from ocp.atomic import atomic_write
+from ocp.params import dumps_config, load_config, save_config
+from ocp.pi_optimize import OptimizeSettings, margin_rows, optimize_gains, set_costs
 from ocp.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
 
 _PLOTS = [f"bode_{lp}.png" for lp in LOOPS] + ["pzmap.png"]
+#: controller fields reported with the analysis
+GAINS = ("K_Pi", "K_Ii", "xi_i_max", "K_Pv", "K_Iv", "K_Pw", "K_Iw", "w_e", "w_f", "K_ff")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,11 +36,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--check", metavar="FILE", help="check the gains of a config TOML; exit 1 if a loop is "
                                                    "unstable")
     p.add_argument("--no-plots", action="store_true", help="do not write the Bode and pole-zero plots")
+    p.add_argument("--optimize", action="store_true",
+                   help="choose the gains (speed, DC-link and current PI, DC filter corners) that minimise the "
+                        "barrier cost over training faults, keeping the nominal tracking and a phase margin of "
+                        "30 deg (ocp.pi_optimize); writes OUT/gains.toml and OUT/summary.json")
+    p.add_argument("--feedforward", action="store_true",
+                   help="with --optimize: also tune the load-power feedforward gain controller.K_ff (from 1)")
+    d = OptimizeSettings()
+    p.add_argument("--iterations", type=int, default=d.iterations, help=f"--optimize: Adam steps ({d.iterations})")
+    p.add_argument("--faults", type=int, default=d.n_faults,
+                   help=f"--optimize: training faults in the objective ({d.n_faults})")
+    p.add_argument("--seed", type=int, default=d.seed, help=f"--optimize: seed of the fault subset ({d.seed})")
     add_common(p, out_default="results/tune")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.optimize:
+        return run_optimize(args)
+    if args.feedforward:
+        raise ValueError("--feedforward goes with --optimize")
     if args.check and (args.config or args.bandwidth or args.damping or args.write):
         raise ValueError("--check FILE takes the gains from FILE; it combines with none of "
                          "--config, --bandwidth, --damping, --write")
@@ -55,8 +77,7 @@ def run(args: argparse.Namespace) -> int:
     report = analysis.report
     bad = unstable_loops(analysis)
     report["unstable_loops"] = bad
-    report["gains"] = {k: getattr(cfg.controller, k) for k in ("K_Pi", "K_Ii", "xi_i_max", "K_Pv", "K_Iv",
-                                                                "K_Pw", "K_Iw")}
+    report["gains"] = {k: getattr(cfg.controller, k) for k in GAINS}
     written = []
     if plots:
         written = save_plots(analysis, out)
@@ -118,4 +139,82 @@ def format_report(r: dict[str, Any]) -> str:
                      f"{v['model_pole_mismatch']:.3g} of them (z plane)")
     if r.get("unstable_loops"):
         lines.append(f"UNSTABLE: {', '.join(r['unstable_loops'])}")
+    return "\n".join(lines)
+
+
+def _analysis(cfg: Any) -> dict[str, Any]:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return analyse(cfg).report
+
+
+def run_optimize(args: argparse.Namespace) -> int:
+    """``afe tune --optimize``: gains, margins before and after, training and validation cost."""
+    if args.check or args.bandwidth or args.damping or args.write:
+        raise ValueError("--optimize combines with none of --check, --bandwidth, --damping, --write")
+    cfg = config_from(args)
+    out = Path(args.out)
+    gains_path, summary_path = out / "gains.toml", out / "summary.json"
+    refuse_overwrite([gains_path, summary_path], args.force)
+    settings = OptimizeSettings(iterations=args.iterations, n_faults=args.faults, seed=args.seed,
+                                feedforward=args.feedforward)
+    bar = tqdm(total=settings.iterations, desc="tune --optimize", unit="it", dynamic_ncols=True,
+               disable=args.json)
+
+    def progress(row: dict[str, Any]) -> None:
+        bar.update()
+        bar.set_postfix(cost=f"{row['train_cost']:.3g}", nom_v=f"{row['nominal_v']:.2f}",
+                        nom_w=f"{row['nominal_w']:.2f}", lr=f"{row['lr']:.2g}")
+
+    res = optimize_gains(cfg, settings, progress)
+    bar.close()
+    tuned = cfg.replace(controller=res.controller)
+    before, after = _analysis(cfg), _analysis(tuned)
+    summary = {
+        "settings": {**{k: getattr(settings, k) for k in ("iterations", "lr", "n_faults", "seed", "rho", "pm_min",
+                                                          "max_halvings", "feedforward")},
+                     "tuned": list(res.names), "faults": list(res.faults)},
+        "seconds": res.seconds, "objective_start": res.objective0, "objective": res.objective,
+        "gains_before": {k: getattr(cfg.controller, k) for k in GAINS},
+        "gains_after": {k: getattr(tuned.controller, k) for k in GAINS},
+        "margins_before": margin_rows(before), "margins_after": margin_rows(after),
+        "max_abs_eigenvalue": [before["max_abs_eigenvalue"], after["max_abs_eigenvalue"]],
+        "costs_before": set_costs(cfg), "costs_after": set_costs(tuned),
+        "history": res.history,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    header = (f"# afe tune --optimize{' --feedforward' if settings.feedforward else ''} --iterations "
+              f"{settings.iterations} --faults {settings.n_faults} --seed {settings.seed}"
+              f"{' --config ' + args.config if args.config else ''}\n"
+              f"# training cost {summary['costs_before']['train_cost']:.4g} -> "
+              f"{summary['costs_after']['train_cost']:.4g}, held-out {summary['costs_before']['heldout_cost']:.4g} "
+              f"-> {summary['costs_after']['heldout_cost']:.4g} ({res.seconds:.0f} s)\n")
+    atomic_write(gains_path, lambda tmp: tmp.write_text(header + dumps_config(tuned, ["controller"])))
+    atomic_write(summary_path, lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+    if args.json:
+        print_json(summary)
+    else:
+        print(format_optimize(summary))
+        print(f"wrote {gains_path}\nwrote {summary_path}")
+    return 0
+
+
+def format_optimize(s: dict[str, Any]) -> str:
+    """Readable text of the ``afe tune --optimize`` summary: gains, costs, margins before and after."""
+    lines = [f"tuned in {s['seconds']:.0f} s; objective {s['objective_start']:.4g} -> {s['objective']:.4g}",
+             "gain          paper-preset        tuned"]
+    lines += [f"  {k:9s} {s['gains_before'][k]:14.6g} {s['gains_after'][k]:14.6g}" for k in GAINS]
+    cb, ca_ = s["costs_before"], s["costs_after"]
+    lines.append(f"cost: training {cb['train_cost']:.4g} -> {ca_['train_cost']:.4g}, held-out "
+                 f"{cb['heldout_cost']:.4g} -> {ca_['heldout_cost']:.4g}, test profile {cb['test']['cost']:.4g} -> "
+                 f"{ca_['test']['cost']:.4g} (v_dc min {cb['test']['v_dc_min']:.1f} -> {ca_['test']['v_dc_min']:.1f} V)")
+    lines.append(f"max |eig| {s['max_abs_eigenvalue'][0]:.6f} -> {s['max_abs_eigenvalue'][1]:.6f}")
+    lines.append("exact loop   PM deg (before -> after)   crossover rad/s       GM              step rise / overshoot")
+    for lp, b in s["margins_before"].items():
+        a = s["margins_after"][lp]
+        lines.append(f"  {lp:9s}  {_num(b['phase_margin_deg'], '.1f'):>6s} -> {_num(a['phase_margin_deg'], '.1f'):>6s}"
+                     f"   {_num(b['gain_crossover_rad_s']):>8s} -> {_num(a['gain_crossover_rad_s']):>8s}"
+                     f"   {_num(b['gain_margin']):>6s} -> {_num(a['gain_margin']):>6s}"
+                     f"   {_num(b.get('rise_time_s'))} s / {_num(b.get('overshoot_pct'), '.3g')} % -> "
+                     f"{_num(a.get('rise_time_s'))} s / {_num(a.get('overshoot_pct'), '.3g')} %")
     return "\n".join(lines)

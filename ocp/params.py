@@ -211,6 +211,9 @@ class ControllerParams(_Section):
     i_dc_cap_factor: float = _f(1.2 * 3150.0 / 5000.0, "pos", "i_dc cap per unit of i_max")
     R_a: float = _f(0.0, "nonneg", "active-damping resistance, Ohm")
     w_eps: float = _f(1e-3, "pos", "floor of |w| in P_max/|w|, rad/s (avoids 0/0 at standstill)")
+    K_ff: float = _f(0.0, "nonneg", "load-power feedforward: share of the present load current tau_m w / v_dc "
+                     "not yet passed on by the filtered incremental path, added to the DC-current reference "
+                     "(0: the paper, off; 1: in full; ocp.pi_cascade)")
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,24 @@ the spec leaves room:
 - norms are ``sqrt(max(x^2 + y^2, TINY))`` and the norm limits are written
   ``x * lim / max(|x|, lim)``: exact above ``1e-15`` and with finite gradients
   at 0, on every backend alike.
+
+Load-power feedforward (``controller.K_ff``, 0 in the paper preset). The
+paper's incremental DC PI already carries the load current
+``i_ff = tau_m w / v_dc``: ``i_dc`` integrates the increments of its filtered
+value ``i_f``, which is the same as adding ``i_f`` to a positional PI whose
+integrator is clamped so that the sum stays within ``+-i_dc,max`` (clamping
+anti-windup on the sum). What that path lacks is the *present* load power: it
+reaches ``P*`` through the 450 Hz filter and one step late, while the torque
+limit ``P_max/|w|`` moves ``tau_m`` with ``|v_g|`` at every step of an
+unbalanced fault. With ``K_ff > 0`` the DC-current reference of step t is
+``i_dc + K_ff (i_ff,t - i_f,t)``, limited to ``+-i_dc,max,t`` (the present
+grid capability), so ``P* = v_ref`` times that: ``K_ff = 1`` feeds the load
+power of step t in full. The term is zero in steady state (the operating
+point does not move) and leaves the integrator alone; no further filter is
+needed, ``tau_m`` being the torque reference computed at t and ``w`` the
+measured speed. With ``K_ff = 0`` the term is not built at all (a Python
+branch), so the paper's expression graph is unchanged; a symbolic or tensor
+``K_ff`` (a gain being tuned, :mod:`ocp.pi_optimize`) builds it.
 """
 
 from __future__ import annotations
@@ -38,6 +56,11 @@ def limit_norm(ops: Ops, a: Any, b: Any, limit: Any) -> tuple[Any, Any, Any]:
     n = norm2(ops, a, b)
     k = limit / ops.fmax(n, limit)
     return a * k, b * k, n
+
+
+def _is_zero(x: Any) -> bool:
+    """True for a plain number equal to 0 (a tensor or symbol is a tuned value: not zero)."""
+    return isinstance(x, (int, float)) and x == 0
 
 
 @dataclass(frozen=True)
@@ -103,7 +126,11 @@ def pi_cascade(eta: list[Any], u: list[Any], d: list[Any], p: DriveParams, c: Co
     i_dc_next = clamp(ops, i_dc + h * (c.K_Pv * de_f + c.K_Iv * e_f + di_f), -i_dc_max, i_dc_max)
 
     # current reference from P* and Q*, norm-limited to i_max
-    p_ref = i_dc * p.v_ref
+    if not _is_zero(c.K_ff):
+        # load-power feedforward of step t, limited to the present grid capability (module docstring)
+        p_ref = clamp(ops, i_dc + c.K_ff * (i_ff - i_f), -i_dc_max, i_dc_max) * p.v_ref
+    else:
+        p_ref = i_dc * p.v_ref
     v2 = ops.fmax(v_a * v_a + v_b * v_b, 1.0)
     ir_a = (p_ref * v_a + p.Q_ref * v_b) / v2
     ir_b = (p_ref * v_b - p.Q_ref * v_a) / v2

@@ -1,0 +1,361 @@
+"""Fault-tuned PI gains: the barrier cost of :mod:`ocp.loss` minimised over the training faults.
+
+The decision variables are log-multipliers ``theta`` of the paper's values
+of the gains in :data:`TUNED` (speed, DC-link and current PI, the DC-link
+error and feed-forward filter corners) and, with ``feedforward``, of the
+load-power feedforward gain ``K_ff`` (from 1). The current integrator's clamp
+``xi_i_max`` follows ``1/|K_Ii|`` so that the voltage it may hold stays the
+paper's.
+
+Objective, every term per unit of the paper gains' own value so that all are
+near 1 at the start:
+
+- ``J_train / J_train,0``: the mean barrier cost of :mod:`ocp.loss` over
+  ``n_faults`` training faults (a seeded subset of ``fault_set(cfg, "train")``);
+- the nominal step responses are kept by a penalty
+  ``rho sum_k relu(J_k / J_k,0 - 1)^2`` over ``k`` in {v_dc, w}: ``J_k`` is the
+  mean squared per-unit deviation of ``v_dc`` from ``v_ref`` and of ``w`` from
+  ``w_ref`` on a balanced grid with a load step (:func:`nominal_profile`), so a
+  candidate may not track worse than the paper's gains there.
+
+Gradients are exact: the closed loop of :mod:`ocp.closed_loop` (the same
+equations, once) is built with the tuned gains as CasADi symbols, rolled out
+with ``mapaccum`` over the horizon and ``map`` over the faults, and
+differentiated by CasADi's AD (:func:`batch_cost`); Adam steps on ``theta``.
+(The batched torch loop gives the same gradients, but eagerly it took
+19 s per gradient of 33 faults over 2000 steps on the loaded 2-core machine,
+CasADi 2.1 s.)
+Every iterate is checked before it is accepted (:func:`admissible`: dq
+eigenvalues inside the unit circle, Floquet multipliers, a phase margin of at
+least ``pm_min`` on every exact loop of :mod:`ocp.tuning`); a refused step is
+halved towards the last accepted point, and after ``max_halvings`` the step
+size is halved instead. The result is the accepted iterate with the lowest
+objective, so it is never unstable or marginal. Deterministic for a seed
+(float64, one thread, a fixed fault subset).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import warnings
+from dataclasses import dataclass, field, replace
+from types import SimpleNamespace
+from typing import Any, Callable
+
+import casadi as ca
+import numpy as np
+
+from .backends import CASADI
+from .closed_loop import step
+from .loss import stage_loss
+from .params import Config, ConfigError, ControllerParams
+from .pi_cascade import norm2
+from .scenarios import LoadStep, Profile, disturbance, fault_set
+
+__all__ = ["TUNED", "OptimizeSettings", "nominal_profile", "gains_at", "admissible", "batch_cost",
+           "OptimizeResult", "optimize_gains"]
+
+#: controller fields tuned (log-multipliers of the paper's values)
+TUNED = ("K_Pw", "K_Iw", "K_Pv", "K_Iv", "K_Pi", "K_Ii", "w_e", "w_f")
+
+
+@dataclass(frozen=True)
+class OptimizeSettings:
+    """How :func:`optimize_gains` searches.
+
+    Attributes
+    ----------
+    iterations : Adam steps
+    lr : Adam step size on the log-multipliers (0.05: about 5 % per step)
+    n_faults : training faults in the objective (seeded subset of the 300)
+    seed : picks the subset
+    rho : weight of the nominal-tracking penalty
+    pm_min : smallest accepted phase margin on every exact loop, deg
+    max_halvings : step halvings towards the last accepted point before the step size is halved
+    feedforward : also tune ``K_ff`` (starting from 1)
+    """
+
+    iterations: int = 40
+    lr: float = 0.05
+    n_faults: int = 48
+    seed: int = 0
+    rho: float = 1000.0
+    pm_min: float = 30.0
+    max_halvings: int = 3
+    feedforward: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "n_faults", "max_halvings"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "max_halvings" else 1):
+                raise ConfigError(f"{name} = {v!r} is invalid: must be an integer >= "
+                                  f"{0 if name == 'max_halvings' else 1}")
+        for name in ("lr", "rho", "pm_min"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"{name} = {v!r} is invalid: must be a finite number > 0")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return TUNED + (("K_ff",) if self.feedforward else ())
+
+
+def nominal_profile(cfg: Config) -> Profile:
+    """Balanced grid, load torque stepped to half its value on ``[h/10, h/2)`` of the horizon ``h``."""
+    n = cfg.scenarios.horizon
+    frac = 0.5 * cfg.drive.load_fraction
+    return Profile(n, loads=(LoadStep(n // 10, n // 2, frac),), name="nominal_load_step")
+
+
+def _start(c: ControllerParams, names: tuple[str, ...]) -> dict[str, float]:
+    """The values ``theta = 0`` stands for (``K_ff`` starts at 1 when it is tuned)."""
+    return {k: (1.0 if k == "K_ff" and c.K_ff == 0 else getattr(c, k)) for k in names}
+
+
+def gains_at(c: ControllerParams, names: tuple[str, ...], theta: np.ndarray) -> ControllerParams:
+    """``c`` with each of ``names`` scaled by ``exp(theta)`` (and ``xi_i_max`` by ``K_Ii0 / K_Ii``)."""
+    start = _start(c, names)
+    values = {k: start[k] * math.exp(float(t)) for k, t in zip(names, theta)}
+    if "K_Ii" in values:
+        values["xi_i_max"] = c.xi_i_max * c.K_Ii / values["K_Ii"]
+    return replace(c, **values)
+
+
+def admissible(cfg: Config, pm_min: float = 30.0) -> list[str]:
+    """Why the gains of ``cfg`` are refused (empty when accepted).
+
+    Each reason names the loop: an eigenvalue of the dq closed loop on or
+    outside the unit circle (:func:`ocp.tuning.unstable_loops`), a Floquet
+    multiplier of the 80-step Poincare map at or beyond 1, no equilibrium, or a
+    phase margin below ``pm_min`` (deg) on an exact loop (``current``,
+    ``current_q``, ``dc``, ``speed``).
+    """
+    from .tuning import analyse, unstable_loops
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)
+            a = analyse(cfg)
+    except ValueError as exc:  # no equilibrium near the nominal one
+        return [f"no operating point ({exc})"]
+    reasons = [f"{lp} loop unstable (|eig| >= 1)" for lp in unstable_loops(a)]
+    fl = a.report.get("floquet", {})
+    if fl.get("multiplier_max_abs", 0.0) >= 1.0:
+        reasons.append(f"Floquet multiplier {fl['multiplier_max_abs']:.6g} >= 1")
+    for lp, v in a.report["loops"].items():
+        for kind, label in (("exact", lp), ("exact_q", f"{lp}_q")):
+            if kind not in v:
+                continue
+            pm = v[kind]["phase_margin_deg"]
+            if not v[kind]["closed_loop_stable"]:
+                reasons.append(f"{label} loop unstable (exact loop)")
+            elif pm is not None and pm < pm_min:
+                reasons.append(f"{label} loop phase margin {pm:.1f} deg < {pm_min:g}")
+    return reasons
+
+
+class _Gains:
+    """A :class:`ControllerParams` look-alike whose tuned gains are CasADi symbols (the others: floats)."""
+
+    def __init__(self, base: ControllerParams, values: dict[str, Any]) -> None:
+        self._base, self._values = base, values
+
+    def __getattr__(self, name: str) -> Any:
+        values = self.__dict__["_values"]
+        return values[name] if name in values else getattr(self.__dict__["_base"], name)
+
+
+def batch_cost(cfg: Config, names: tuple[str, ...], steps: int, batch: int) -> ca.Function:
+    """Per-sample costs of the closed loop as a CasADi function of the log-multipliers, with its Jacobian.
+
+    The cascade of :mod:`ocp.pi_cascade` evaluated with the gains ``names``
+    as SX symbols (``start * exp(theta)``), the per-step cost accumulated as
+    three more states, ``mapaccum`` over ``steps`` and ``map`` over ``batch``.
+
+    Returns
+    -------
+    ``f(theta (n,), d (3, steps * batch), eta0 (10,)) -> (costs (3, batch), jac (3 batch, n))``:
+    per sample (column) the mean over steps 1..T of the barrier cost of
+    :mod:`ocp.loss` and of the squared per-unit deviations of ``v_dc`` and
+    ``w``; ``jac`` is the Jacobian of ``costs`` (column-major) in ``theta``.
+    Sample ``b`` is driven by the columns ``b steps .. (b+1) steps - 1`` of ``d``.
+    """
+    p, c = cfg.drive, cfg.controller
+    n = len(names)
+    start = _start(c, names)
+    theta = ca.SX.sym("theta", n)
+    values = {k: start[k] * ca.exp(theta[i]) for i, k in enumerate(names)}
+    if "K_Ii" in values:
+        values["xi_i_max"] = c.xi_i_max * c.K_Ii / values["K_Ii"]
+    view = SimpleNamespace(drive=p, controller=_Gains(c, values), loss=cfg.loss)
+    x, d = ca.SX.sym("x", 13), ca.SX.sym("d", 3)
+    nxt, _ = step([x[k] for k in range(10)], [0.0, 0.0], [d[0], d[1], d[2]], view, CASADI)
+    acc = [x[10] + stage_loss(nxt[1], norm2(CASADI, nxt[2], nxt[3]), view, CASADI),
+           x[11] + (nxt[1] / p.v_ref - 1.0) ** 2,
+           x[12] + (nxt[0] / p.w_ref - 1.0) ** 2]
+    f = ca.Function("cost_step", [x, d, theta], [ca.vertcat(*nxt, *acc)])
+    roll = f.mapaccum("cost_roll", steps).map(batch)
+    th = ca.MX.sym("theta", n)
+    dd = ca.MX.sym("d", 3, steps * batch)
+    e0 = ca.MX.sym("eta0", 10)
+    xs = roll(ca.repmat(ca.vertcat(e0, ca.DM.zeros(3)), 1, batch), dd, ca.repmat(th, 1, steps * batch))
+    costs = xs[10:13, [steps * (b + 1) - 1 for b in range(batch)]] / steps
+    return ca.Function("batch_cost", [th, dd, e0], [costs, ca.jacobian(ca.vec(costs), th)],
+                       ["theta", "d", "eta0"], ["costs", "jac"])
+
+
+@dataclass(frozen=True)
+class OptimizeResult:
+    """What :func:`optimize_gains` found.
+
+    ``controller``: the accepted gains with the lowest objective; ``theta``
+    their log-multipliers over ``names``; ``history``: one dict per
+    iteration (objective terms, accepted, step size); ``objective0`` and
+    ``objective``: at the paper's gains and at the result; ``seconds``: wall time.
+    """
+
+    controller: ControllerParams
+    names: tuple[str, ...]
+    theta: np.ndarray
+    objective0: float
+    objective: float
+    history: list[dict[str, Any]] = field(default_factory=list)
+    faults: tuple[int, ...] = ()
+    seconds: float = 0.0
+
+
+def optimize_gains(cfg: Config, settings: OptimizeSettings = OptimizeSettings(),
+                   progress: Callable[[dict[str, Any]], None] | None = None) -> OptimizeResult:
+    """Minimise the training barrier cost over the PI gains, keeping the nominal tracking (module docstring).
+
+    Raises
+    ------
+    ConfigError if the starting gains (``cfg.controller``, with ``K_ff = 1`` when tuned) are refused
+    by :func:`admissible`, or ``n_faults`` exceeds the training set.
+    """
+    from .steady_state import operating_point
+
+    t0 = time.perf_counter()
+    s = settings
+    names = s.names
+    c0 = cfg.controller
+    faults = fault_set(cfg, "train")
+    if s.n_faults > len(faults):
+        raise ConfigError(f"n_faults = {s.n_faults} is invalid: the training set has {len(faults)} faults")
+    pick = tuple(sorted(np.random.default_rng(s.seed).choice(len(faults), s.n_faults, replace=False).tolist()))
+    profiles = [faults[i] for i in pick] + [nominal_profile(cfg)]
+    steps = cfg.scenarios.horizon
+    d = np.hstack([disturbance(pr, cfg.drive).T for pr in profiles])
+    eta0 = operating_point(cfg)
+    fun = batch_cost(cfg, names, steps, len(profiles))
+
+    def evaluate(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``[train cost, nominal dv, nominal dw]`` (3,) and its Jacobian (3, n)."""
+        costs, jac = fun(theta, d, eta0)
+        costs = np.asarray(costs)
+        jac = np.asarray(jac).reshape(len(profiles), 3, len(names))  # vec(costs) is column-major
+        return (np.array([costs[0, :-1].mean(), costs[1, -1], costs[2, -1]]),
+                np.vstack([jac[:-1, 0].mean(axis=0), jac[-1, 1], jac[-1, 2]]))
+
+    theta = np.zeros(len(names))
+    refused = admissible(cfg.replace(controller=gains_at(c0, names, theta)), s.pm_min)
+    if refused:
+        raise ConfigError("the starting gains are refused: " + "; ".join(refused))
+    ref, _ = evaluate(theta)
+
+    def objective(theta: np.ndarray) -> tuple[float, np.ndarray, dict[str, float]]:
+        v, jac = evaluate(theta)
+        ratio = v / ref
+        excess = np.maximum(ratio[1:] - 1.0, 0.0)
+        obj = ratio[0] + s.rho * float(np.sum(excess ** 2))
+        grad = jac[0] / ref[0] + s.rho * (2.0 * excess / ref[1:]) @ jac[1:]
+        return obj, grad, {"train_cost": float(v[0]), "nominal_v": float(ratio[1]), "nominal_w": float(ratio[2]),
+                           "objective": float(obj)}
+
+    adam = _Adam(len(names), s.lr)
+    best_theta, best_obj = theta.copy(), math.inf
+    history: list[dict[str, Any]] = []
+    for it in range(s.iterations):
+        obj, grad, terms = objective(theta)
+        if not math.isfinite(obj):
+            raise FloatingPointError(f"the objective became {obj} at iteration {it} (theta {theta.tolist()})")
+        if obj < best_obj:
+            best_obj, best_theta = obj, theta.copy()
+        last = theta.copy()
+        theta = last + adam.step(grad)
+        refused = []
+        for _ in range(s.max_halvings + 1):
+            refused = admissible(cfg.replace(controller=gains_at(c0, names, theta)), s.pm_min)
+            if not refused:
+                break
+            theta = 0.5 * (theta + last)
+        if refused:
+            theta = last
+            adam.lr *= 0.5
+        row = {"iteration": it, **terms, "lr": adam.lr, "refused": refused,
+               "multipliers": dict(zip(names, np.exp(last).tolist()))}
+        history.append(row)
+        if progress is not None:
+            progress(row)
+    obj, _, _ = objective(theta)  # the last step's point
+    if obj < best_obj:
+        best_obj, best_theta = obj, theta.copy()
+    return OptimizeResult(gains_at(c0, names, best_theta), names, best_theta, history[0]["objective"],
+                          best_obj, history, pick, time.perf_counter() - t0)
+
+
+class _Adam:
+    """Adam (Kingma and Ba 2015) on a numpy vector; ``step(grad)`` returns the increment."""
+
+    def __init__(self, n: int, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.lr, self.betas, self.eps = lr, betas, eps
+        self.m, self.v, self.t = np.zeros(n), np.zeros(n), 0
+
+    def step(self, grad: np.ndarray) -> np.ndarray:
+        b1, b2 = self.betas
+        self.t += 1
+        self.m = b1 * self.m + (1 - b1) * grad
+        self.v = b2 * self.v + (1 - b2) * grad * grad
+        m_hat, v_hat = self.m / (1 - b1 ** self.t), self.v / (1 - b2 ** self.t)
+        return -self.lr * m_hat / (np.sqrt(v_hat) + self.eps)
+
+
+def set_costs(cfg: Config) -> dict[str, Any]:
+    """Mean barrier cost of ``cfg``'s cascade over the training and held-out faults, and the test profile's metrics.
+
+    CasADi path (:func:`ocp.closed_loop.simulate`), each run from the operating point of ``cfg``.
+
+    Returns
+    -------
+    dict: ``train_cost`` (mean over ``fault_set(cfg, "train")``), ``heldout_cost`` (over ``"heldout"``),
+    ``test`` (:func:`ocp.metrics.trajectory_metrics` of the test profile).
+    """
+    from .closed_loop import simulate
+    from .metrics import trajectory_metrics
+    from .scenarios import test_profile
+    from .steady_state import operating_point
+
+    eta0 = operating_point(cfg)
+
+    def cost(profile: Profile) -> float:
+        return trajectory_metrics(simulate(cfg, eta0, disturbance(profile, cfg.drive), with_signals=False),
+                                  cfg)["cost"]
+
+    return {"train_cost": float(np.mean([cost(pr) for pr in fault_set(cfg, "train")])),
+            "heldout_cost": float(np.mean([cost(pr) for pr in fault_set(cfg, "heldout")])),
+            "test": trajectory_metrics(simulate(cfg, eta0, disturbance(test_profile(cfg), cfg.drive)), cfg)}
+
+
+def margin_rows(report: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per exact loop of :func:`ocp.tuning.analyse`'s report: phase margin (deg), gain margin, crossover
+    (rad/s), min ``|1 + L|`` and the step figures; keys ``current``, ``current_q``, ``dc``, ``speed``."""
+    rows = {}
+    for lp, v in report["loops"].items():
+        for kind, label in (("exact", lp), ("exact_q", f"{lp}_q")):
+            if kind in v:
+                m = v[kind]
+                rows[label] = {"phase_margin_deg": m["phase_margin_deg"], "gain_margin": m["gain_margin"],
+                               "gain_crossover_rad_s": m["gain_crossover_rad_s"],
+                               "stability_margin": m["stability_margin"], **m.get("step", {})}
+    return rows
