@@ -14,7 +14,7 @@ from tqdm import tqdm
 from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite
 from ocp.atomic import atomic_write
 from ocp.params import dumps_config, load_config, save_config
-from ocp.pi_optimize import OptimizeSettings, margin_rows, optimize_gains, set_costs
+from ocp.pi_optimize import LOOP_GAINS, OptimizeSettings, margin_rows, optimize_gains, set_costs
 from ocp.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
 
 _PLOTS = [f"bode_{lp}.png" for lp in LOOPS] + ["pzmap.png"]
@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--faults", type=int, default=d.n_faults,
                    help=f"--optimize: training faults in the objective ({d.n_faults})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"--optimize: seed of the fault subset ({d.seed})")
+    p.add_argument("--loops", default=",".join(d.loops),
+                   help=f"--optimize: loops whose gains are tuned, of {','.join(LOOP_GAINS)} ({','.join(d.loops)}; "
+                        "dc includes its filter corners)")
     add_common(p, out_default="results/tune")
     p.set_defaults(func=run)
 
@@ -157,7 +160,8 @@ def run_optimize(args: argparse.Namespace) -> int:
     gains_path, summary_path = out / "gains.toml", out / "summary.json"
     refuse_overwrite([gains_path, summary_path], args.force)
     settings = OptimizeSettings(iterations=args.iterations, n_faults=args.faults, seed=args.seed,
-                                feedforward=args.feedforward)
+                                feedforward=args.feedforward,
+                                loops=tuple(lp.strip() for lp in args.loops.split(",") if lp.strip()))
     bar = tqdm(total=settings.iterations, desc="tune --optimize", unit="it", dynamic_ncols=True,
                disable=args.json)
 
@@ -172,7 +176,8 @@ def run_optimize(args: argparse.Namespace) -> int:
     before, after = _analysis(cfg), _analysis(tuned)
     summary = {
         "settings": {**{k: getattr(settings, k) for k in ("iterations", "lr", "n_faults", "seed", "rho", "pm_min",
-                                                          "max_halvings", "feedforward")},
+                                                          "max_halvings", "feedforward", "loops",
+                                                          "overshoot_slack", "rise_ratio")},
                      "tuned": list(res.names), "faults": list(res.faults)},
         "seconds": res.seconds, "objective_start": res.objective0, "objective": res.objective,
         "gains_before": {k: getattr(cfg.controller, k) for k in GAINS},
@@ -184,7 +189,8 @@ def run_optimize(args: argparse.Namespace) -> int:
     }
     out.mkdir(parents=True, exist_ok=True)
     header = (f"# afe tune --optimize{' --feedforward' if settings.feedforward else ''} --iterations "
-              f"{settings.iterations} --faults {settings.n_faults} --seed {settings.seed}"
+              f"{settings.iterations} --faults {settings.n_faults} --seed {settings.seed} --loops "
+              f"{','.join(settings.loops)}"
               f"{' --config ' + args.config if args.config else ''}\n"
               f"# training cost {summary['costs_before']['train_cost']:.4g} -> "
               f"{summary['costs_after']['train_cost']:.4g}, held-out {summary['costs_before']['heldout_cost']:.4g} "

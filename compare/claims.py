@@ -24,7 +24,8 @@ from ocp.scenarios import Profile
 from . import controllers as registry
 from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
 
-__all__ = ["PAPER_CONTROLLER", "Claim", "ClaimDef", "Evidence", "gather", "CLAIMS", "check"]
+__all__ = ["PAPER_CONTROLLER", "CLASSICAL", "Claim", "ClaimDef", "Evidence", "gap_closed", "gather", "CLAIMS",
+           "check"]
 
 #: the controller the paper's claims are about
 PAPER_CONTROLLER = "rpb"
@@ -62,6 +63,7 @@ class Evidence:
     realtime : :data:`REALTIME_NMPC`'s per-step time (``p95``, ``median``, s; ``path`` it was measured on)
         and quality (``v_dc_min``, ``time_above_i_max``) and rPB's ``rpb_v_dc_min`` on
         :data:`REALTIME_SCENARIO`, from the records
+    gap : :func:`gap_closed` on the test profile (or, where the bound lacks it, on ``test_first``)
     """
 
     cfg: Config
@@ -77,11 +79,61 @@ class Evidence:
     spectrum_rpb: Metrics | None = None
     onset_mg: tuple[float, float, float, float] | None = None
     realtime: dict[str, Any] | None = None
+    gap: dict[str, Any] | None = None
+
+
+#: the classical baselines whose share of the gap to the bound is set against rPB's
+CLASSICAL = ("pi-tuned", "pi-ff", "pi-tuned-ff")
+
+
+def gap_closed(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """Share of the gap between the base controller and the OCP bound that each controller closes.
+
+    On the scenario ``test`` where the bound has a record there, else ``test_first``; per controller
+    of :data:`CLASSICAL` and rPB that has a record on it: ``(J_base - J) / (J_base - J_bound)`` of the
+    cost and ``(v - v_base) / (v_bound - v_base)`` of the v_dc minimum (1: as good as the bound).
+
+    Returns
+    -------
+    ``{"scenario": name, "cost": {controller: share}, "v_dc_min": {controller: share}}``, or None
+    without a base and a bound record on either scenario.
+    """
+    base, bound = registry.reference().name, registry.bound().name
+    for scenario in ("test", "test_first"):
+        m = {r["controller"]: r["metrics"] for r in records
+             if r["scenario"] == scenario and "cost" in r.get("metrics", {})}
+        if base in m and bound in m:
+            break
+    else:
+        return None
+    out: dict[str, Any] = {"scenario": scenario, "cost": {}, "v_dc_min": {}}
+    for name in (*CLASSICAL, PAPER_CONTROLLER):
+        if name in m:
+            for key, sign in (("cost", -1.0), ("v_dc_min", 1.0)):
+                gap = m[bound][key] - m[base][key]
+                out[key][name] = (m[name][key] - m[base][key]) / gap if gap * sign > 0 else float("nan")
+    return out
+
+
+def _gap_text(ev: Evidence) -> str:
+    g = ev.gap
+
+    def row(key: str) -> str:
+        return ", ".join(f"{name} {100 * v:.0f} %" for name, v in g[key].items())
+
+    return f"`{g['scenario']}`; cost: {row('cost')}; v_dc min: {row('v_dc_min')}"
+
+
+def _classical_short(ev: Evidence) -> bool:
+    """rPB closes more of the gap than every classical baseline, in cost and in v_dc min."""
+    g = ev.gap
+    return all(g[k].get(PAPER_CONTROLLER, -np.inf) > max((v for n, v in g[k].items() if n != PAPER_CONTROLLER),
+                                                          default=-np.inf) for k in ("cost", "v_dc_min"))
 
 
 def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
     """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
-    ev = Evidence(cfg, profile, records, realtime=_realtime(records))
+    ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records))
     base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
     f1, f2 = profile.faults[0], profile.faults[1]
     win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
@@ -224,6 +276,10 @@ CLAIMS: tuple[ClaimDef, ...] = (
              "least as high as rPB)", ("realtime",), _rt_text,
              lambda ev: not (ev.realtime["p95"] < ev.cfg.drive.h
                              and ev.realtime["v_dc_min"] >= ev.realtime["rpb_v_dc_min"])),
+    # not a claim of the paper: the question a drive engineer asks first (issue 15)
+    ClaimDef("a fault-tuned PI cascade (with load-power feedforward) closes less of the gap between the base "
+             "controller and the OCP bound than rPB (share closed, as cost and as v_dc min)", ("gap",),
+             _gap_text, _classical_short),
 )
 
 

@@ -171,3 +171,12 @@ register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "-
 register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),)))
 register(Controller("mpc-rti-oracle", "ocp.mpc_rti:run_mpc_rti_oracle", "NMPC (RTI, oracle)",
                     (("color", "tab:brown"),)))
+# classical baselines beyond the paper's gains (ocp.pi_variants)
+register(Controller("pi-ff", "ocp.pi_variants:run_pi_ff", "PI + load-power feedforward",
+                    (("color", "tab:olive"), ("ls", "-.")), depends=("ocp",)))
+register(Controller("pi-tuned", "ocp.pi_variants:run_pi_tuned", "PI, fault-tuned gains",
+                    (("color", "tab:cyan"), ("ls", "-.")), options=("gains",),
+                    depends=("ocp", "rpb/checkpoints/pi-tuned.toml"), needs=("rpb/checkpoints/pi-tuned.toml",)))
+register(Controller("pi-tuned-ff", "ocp.pi_variants:run_pi_tuned_ff", "PI, fault-tuned gains + feedforward",
+                    (("color", "tab:pink"), ("ls", "-.")), options=("gains",),
+                    depends=("ocp", "rpb/checkpoints/pi-tuned-ff.toml"), needs=("rpb/checkpoints/pi-tuned-ff.toml",)))

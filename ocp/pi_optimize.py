@@ -1,22 +1,33 @@
 """Fault-tuned PI gains: the barrier cost of :mod:`ocp.loss` minimised over the training faults.
 
-The decision variables are log-multipliers ``theta`` of the paper's values
-of the gains in :data:`TUNED` (speed, DC-link and current PI, the DC-link
-error and feed-forward filter corners) and, with ``feedforward``, of the
-load-power feedforward gain ``K_ff`` (from 1). The current integrator's clamp
-``xi_i_max`` follows ``1/|K_Ii|`` so that the voltage it may hold stays the
-paper's.
+The decision variables are log-multipliers ``theta`` of the starting values
+(``cfg.controller``) of the gains of the chosen loops (:data:`LOOP_GAINS`:
+current PI; DC-link PI with the corners of its error and feed-forward
+filters; speed PI, left out by default, see :class:`OptimizeSettings`) and,
+with ``feedforward``, of the load-power feedforward gain ``K_ff`` (from 1). The
+current integrator's clamp ``xi_i_max`` follows ``1/|K_Ii|`` so that the
+voltage it may hold stays the same.
 
-Objective, every term per unit of the paper gains' own value so that all are
-near 1 at the start:
+Objective, each term per unit of its value at the start so that all are
+near 1 there:
 
 - ``J_train / J_train,0``: the mean barrier cost of :mod:`ocp.loss` over
   ``n_faults`` training faults (a seeded subset of ``fault_set(cfg, "train")``);
-- the nominal step responses are kept by a penalty
-  ``rho sum_k relu(J_k / J_k,0 - 1)^2`` over ``k`` in {v_dc, w}: ``J_k`` is the
+- ``rho sum_k relu(J_k / J_k,0 - 1)^2`` over ``k`` in {v_dc, w}: ``J_k`` is the
   mean squared per-unit deviation of ``v_dc`` from ``v_ref`` and of ``w`` from
-  ``w_ref`` on a balanced grid with a load step (:func:`nominal_profile`), so a
-  candidate may not track worse than the paper's gains there.
+  ``w_ref`` on a balanced grid with a load step (:func:`nominal_profile`): a
+  candidate should not reject a nominal load step worse than the start.
+
+The nominal step responses are kept by a constraint: every iterate is checked
+before it is accepted (:func:`admissible`): dq eigenvalues inside the unit
+circle, Floquet multipliers, a phase margin of at least ``pm_min`` on every
+exact loop of :mod:`ocp.tuning`, and on every exact loop a step overshoot at
+most ``overshoot_slack`` points above and a rise time at most ``rise_ratio``
+times the start's. A refused step is halved towards the last accepted point;
+after ``max_halvings`` it is dropped and the step size halved. The result is
+the accepted iterate with the lowest objective, so it is never unstable,
+marginal or slower. Deterministic for a seed (a fixed fault subset; CasADi's
+evaluation is sequential).
 
 Gradients are exact: the closed loop of :mod:`ocp.closed_loop` (the same
 equations, once) is built with the tuned gains as CasADi symbols, rolled out
@@ -25,13 +36,6 @@ differentiated by CasADi's AD (:func:`batch_cost`); Adam steps on ``theta``.
 (The batched torch loop gives the same gradients, but eagerly it took
 19 s per gradient of 33 faults over 2000 steps on the loaded 2-core machine,
 CasADi 2.1 s.)
-Every iterate is checked before it is accepted (:func:`admissible`: dq
-eigenvalues inside the unit circle, Floquet multipliers, a phase margin of at
-least ``pm_min`` on every exact loop of :mod:`ocp.tuning`); a refused step is
-halved towards the last accepted point, and after ``max_halvings`` the step
-size is halved instead. The result is the accepted iterate with the lowest
-objective, so it is never unstable or marginal. Deterministic for a seed
-(float64, one thread, a fixed fault subset).
 """
 
 from __future__ import annotations
@@ -52,12 +56,16 @@ from .loss import stage_loss
 from .params import Config, ConfigError, ControllerParams
 from .pi_cascade import norm2
 from .scenarios import LoadStep, Profile, disturbance, fault_set
+from .tuning import analyse, unstable_loops
 
-__all__ = ["TUNED", "OptimizeSettings", "nominal_profile", "gains_at", "admissible", "batch_cost",
-           "OptimizeResult", "optimize_gains"]
+__all__ = ["LOOP_GAINS", "TUNED", "OptimizeSettings", "nominal_profile", "gains_at", "admissible", "batch_cost",
+           "OptimizeResult", "optimize_gains", "set_costs", "margin_rows"]
 
-#: controller fields tuned (log-multipliers of the paper's values)
-TUNED = ("K_Pw", "K_Iw", "K_Pv", "K_Iv", "K_Pi", "K_Ii", "w_e", "w_f")
+#: controller fields each loop's tuning may change (log-multipliers of the starting values); the DC
+#: loop's include the corners of its error and feed-forward filters
+LOOP_GAINS = {"current": ("K_Pi", "K_Ii"), "dc": ("K_Pv", "K_Iv", "w_e", "w_f"), "speed": ("K_Pw", "K_Iw")}
+#: every tunable field but the feedforward gain
+TUNED = tuple(k for lp in ("speed", "dc", "current") for k in LOOP_GAINS[lp])
 
 
 @dataclass(frozen=True)
@@ -74,6 +82,12 @@ class OptimizeSettings:
     pm_min : smallest accepted phase margin on every exact loop, deg
     max_halvings : step halvings towards the last accepted point before the step size is halved
     feedforward : also tune ``K_ff`` (starting from 1)
+    loops : the loops whose gains are tuned (:data:`LOOP_GAINS`). The default leaves the speed PI at its
+        values: with the other gains tuned, tuning it as well did not lower the training cost (0.00183
+        against 0.00167 with the paper's speed gains) and slowed its step (overshoot 11.6 -> 18.4 %)
+    overshoot_slack : an accepted candidate's step overshoot on every exact loop is at most this many
+        percentage points above the starting gains'
+    rise_ratio : ... and its rise time at most this many times theirs
     """
 
     iterations: int = 40
@@ -84,6 +98,9 @@ class OptimizeSettings:
     pm_min: float = 30.0
     max_halvings: int = 3
     feedforward: bool = False
+    loops: tuple[str, ...] = ("dc", "current")
+    overshoot_slack: float = 5.0
+    rise_ratio: float = 1.25
 
     def __post_init__(self) -> None:
         for name in ("iterations", "n_faults", "max_halvings"):
@@ -91,14 +108,20 @@ class OptimizeSettings:
             if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "max_halvings" else 1):
                 raise ConfigError(f"{name} = {v!r} is invalid: must be an integer >= "
                                   f"{0 if name == 'max_halvings' else 1}")
-        for name in ("lr", "rho", "pm_min"):
+        bad = [lp for lp in self.loops if lp not in LOOP_GAINS]
+        if bad or not self.loops or len(set(self.loops)) != len(self.loops):
+            raise ConfigError(f"loops = {self.loops!r} is invalid: name each of {', '.join(LOOP_GAINS)} at most "
+                              f"once, at least one")
+        for name in ("lr", "rho", "pm_min", "overshoot_slack", "rise_ratio"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ConfigError(f"{name} = {v!r} is invalid: must be a finite number > 0")
 
     @property
     def names(self) -> tuple[str, ...]:
-        return TUNED + (("K_ff",) if self.feedforward else ())
+        """The tuned fields, in the order of :data:`TUNED` (then ``K_ff``)."""
+        chosen = {k for lp in self.loops for k in LOOP_GAINS[lp]}
+        return tuple(k for k in TUNED if k in chosen) + (("K_ff",) if self.feedforward else ())
 
 
 def nominal_profile(cfg: Config) -> Profile:
@@ -122,17 +145,19 @@ def gains_at(c: ControllerParams, names: tuple[str, ...], theta: np.ndarray) -> 
     return replace(c, **values)
 
 
-def admissible(cfg: Config, pm_min: float = 30.0) -> list[str]:
+def admissible(cfg: Config, pm_min: float = 30.0, steps: tuple[dict[str, dict[str, Any]], float, float] | None = None
+               ) -> list[str]:
     """Why the gains of ``cfg`` are refused (empty when accepted).
 
     Each reason names the loop: an eigenvalue of the dq closed loop on or
     outside the unit circle (:func:`ocp.tuning.unstable_loops`), a Floquet
     multiplier of the 80-step Poincare map at or beyond 1, no equilibrium, or a
     phase margin below ``pm_min`` (deg) on an exact loop (``current``,
-    ``current_q``, ``dc``, ``speed``).
+    ``current_q``, ``dc``, ``speed``). With ``steps = (rows, slack, ratio)``
+    (``rows`` of :func:`margin_rows` for the reference gains) also a step
+    overshoot more than ``slack`` percentage points above the reference's, or a
+    rise time more than ``ratio`` times its.
     """
-    from .tuning import analyse, unstable_loops
-
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
@@ -152,6 +177,16 @@ def admissible(cfg: Config, pm_min: float = 30.0) -> list[str]:
                 reasons.append(f"{label} loop unstable (exact loop)")
             elif pm is not None and pm < pm_min:
                 reasons.append(f"{label} loop phase margin {pm:.1f} deg < {pm_min:g}")
+    if steps is not None and not reasons:
+        ref, slack, ratio = steps
+        for label, row in margin_rows(a.report).items():
+            r0 = ref[label]
+            if row["overshoot_pct"] > r0["overshoot_pct"] + slack:
+                reasons.append(f"{label} loop step overshoot {row['overshoot_pct']:.1f} % > "
+                               f"{r0['overshoot_pct']:.1f} + {slack:g}")
+            if row["rise_time_s"] > ratio * r0["rise_time_s"]:
+                reasons.append(f"{label} loop step rise time {row['rise_time_s']:.4g} s > {ratio:g} x "
+                               f"{r0['rise_time_s']:.4g}")
     return reasons
 
 
@@ -259,9 +294,13 @@ def optimize_gains(cfg: Config, settings: OptimizeSettings = OptimizeSettings(),
                 np.vstack([jac[:-1, 0].mean(axis=0), jac[-1, 1], jac[-1, 2]]))
 
     theta = np.zeros(len(names))
-    refused = admissible(cfg.replace(controller=gains_at(c0, names, theta)), s.pm_min)
+    start_cfg = cfg.replace(controller=gains_at(c0, names, theta))
+    refused = admissible(start_cfg, s.pm_min)
     if refused:
         raise ConfigError("the starting gains are refused: " + "; ".join(refused))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        steps = (margin_rows(analyse(start_cfg).report), s.overshoot_slack, s.rise_ratio)
     ref, _ = evaluate(theta)
 
     def objective(theta: np.ndarray) -> tuple[float, np.ndarray, dict[str, float]]:
@@ -286,7 +325,7 @@ def optimize_gains(cfg: Config, settings: OptimizeSettings = OptimizeSettings(),
         theta = last + adam.step(grad)
         refused = []
         for _ in range(s.max_halvings + 1):
-            refused = admissible(cfg.replace(controller=gains_at(c0, names, theta)), s.pm_min)
+            refused = admissible(cfg.replace(controller=gains_at(c0, names, theta)), s.pm_min, steps)
             if not refused:
                 break
             theta = 0.5 * (theta + last)

@@ -14,7 +14,8 @@ from ocp import pi_optimize
 from ocp.closed_loop import simulate
 from ocp.metrics import trajectory_metrics
 from ocp.params import Config, ScenarioParams, load_config
-from ocp.pi_optimize import OptimizeSettings, TUNED, admissible, batch_cost, gains_at, optimize_gains
+from ocp.pi_optimize import OptimizeSettings, TUNED, admissible, batch_cost, gains_at, margin_rows, optimize_gains
+from ocp.tuning import analyse
 from ocp.scenarios import disturbance, fault_set
 from ocp.steady_state import operating_point
 
@@ -41,6 +42,23 @@ def test_paper_gains_admissible(cfg):
     assert admissible(cfg) == []
 
 
+def test_slower_step_refused_by_name(cfg):
+    """The nominal step responses are kept: a halved speed P gain overshoots more than the paper's + 5 points."""
+    ref = margin_rows(analyse(cfg).report)
+    slow = cfg.replace(controller=replace(cfg.controller, K_Pw=0.5 * cfg.controller.K_Pw))
+    assert admissible(slow) == []  # stable, with margin
+    reasons = admissible(slow, steps=(ref, 5.0, 1.25))
+    assert any(r.startswith("speed loop step") for r in reasons), reasons
+    assert admissible(cfg, steps=(ref, 5.0, 1.25)) == []
+
+
+def test_default_loops_leave_the_speed_pi_alone():
+    assert OptimizeSettings().names == ("K_Pv", "K_Iv", "w_e", "w_f", "K_Pi", "K_Ii")
+    assert OptimizeSettings(loops=("speed",), feedforward=True).names == ("K_Pw", "K_Iw", "K_ff")
+    with pytest.raises(ValueError, match="loops"):
+        OptimizeSettings(loops=("dc", "curent"))
+
+
 def test_gradient_matches_finite_difference_and_simulate(short):
     profiles = fault_set(short, "train")[:2]
     d = np.hstack([disturbance(p, short.drive).T for p in profiles])
@@ -61,14 +79,14 @@ def test_gradient_matches_finite_difference_and_simulate(short):
 
 def test_optimizer_refuses_a_planted_unstable_step(short, monkeypatch):
     """A step onto an unstable candidate is halved towards the last accepted point, then refused."""
-    k = TUNED.index("K_Iv")
-    planted = np.zeros(len(TUNED))
-    planted[k] = 8 * math.log(200.0)  # three halvings leave K_Iv x 200: the DC loop is unstable
+    names = OptimizeSettings().names
+    planted = np.zeros(len(names))
+    planted[names.index("K_Iv")] = 8 * math.log(200.0)  # three halvings leave K_Iv x 200: the DC loop is unstable
     monkeypatch.setattr(pi_optimize._Adam, "step", lambda self, grad: planted)
     res = optimize_gains(short, OptimizeSettings(iterations=1, n_faults=2))
     assert any(r.startswith("dc loop unstable") for r in res.history[0]["refused"])
     assert res.history[0]["lr"] == pytest.approx(0.5 * OptimizeSettings().lr)
-    assert np.array_equal(res.theta, np.zeros(len(TUNED)))  # the start: the only accepted point
+    assert np.array_equal(res.theta, np.zeros(len(names)))  # the start: the only accepted point
     assert admissible(short.replace(controller=res.controller)) == []
 
 

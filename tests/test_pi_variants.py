@@ -1,0 +1,82 @@
+"""The classical baselines pi-ff, pi-tuned and pi-tuned-ff: runners, shipped gains, the gap-to-bound claim."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from afe.cli import main
+from compare import controllers as registry
+from compare.claims import CLAIMS, Evidence, check, gap_closed
+from ocp.closed_loop import simulate
+from ocp.params import Config, DriveParams
+from ocp.pi_optimize import admissible
+from ocp.pi_variants import TUNED, TUNED_FF, gains_file, run_pi_ff, run_pi_tuned, run_pi_tuned_ff
+from ocp.scenarios import balanced, disturbance, phase_drop
+from ocp.steady_state import operating_point
+
+FAULT = phase_drop(600, 100, 500, 1.0)
+
+
+def test_pi_ff_is_the_cascade_with_the_feedforward(cfg, eta0):
+    traj = run_pi_ff(cfg, FAULT, eta0)
+    on = cfg.replace(controller=replace(cfg.controller, K_ff=1.0))
+    ref = simulate(on, operating_point(on), disturbance(FAULT, on.drive))
+    assert np.array_equal(traj["eta"], ref["eta"])
+    assert traj["step_time"].shape == (FAULT.steps,) and np.all(traj["step_time"] > 0)
+    assert not np.array_equal(traj["eta"], simulate(cfg, eta0, disturbance(FAULT, cfg.drive))["eta"])
+
+
+@pytest.mark.parametrize("path", [TUNED, TUNED_FF], ids=["pi-tuned", "pi-tuned-ff"])
+def test_shipped_gains_accepted_and_start_settled(cfg, path):
+    assert main(["tune", "--check", str(path)]) == 0
+    tuned = cfg.replace(controller=gains_file(path))
+    assert admissible(tuned) == []
+    run = run_pi_tuned(cfg, balanced(400), None, gains=path)
+    assert np.allclose(run["eta"][-1, :2], run["eta"][0, :2], rtol=1e-9)  # w and v_dc stay put
+    assert run["eta"][0, 1] == pytest.approx(cfg.drive.v_ref, rel=1e-6)
+
+
+def test_tuned_runners_use_the_plant_of_the_scenario(cfg, eta0):
+    plant = cfg.replace(drive=replace(cfg.drive, C=0.8 * cfg.drive.C))
+    a = run_pi_tuned_ff(cfg, FAULT, eta0, plant_cfg=plant)
+    b = run_pi_tuned_ff(cfg, FAULT, eta0)
+    tuned = plant.replace(controller=gains_file(TUNED_FF))
+    assert np.array_equal(a["eta"], simulate(tuned, operating_point(tuned), disturbance(FAULT, tuned.drive))["eta"])
+    assert not np.array_equal(a["eta"], b["eta"])
+
+
+def test_registered_on_every_family():
+    for name in ("pi-tuned", "pi-ff", "pi-tuned-ff"):
+        c = registry.get(name)
+        assert not c.costly and c.role == "controller"
+    assert registry.availability()["pi-tuned"] == "ok"
+
+
+def _records(metrics: dict[str, tuple[float, float]], scenario: str = "test") -> list[dict]:
+    return [{"controller": c, "scenario": scenario, "metrics": {"cost": j, "v_dc_min": v}}
+            for c, (j, v) in metrics.items()]
+
+
+def test_gap_closed_and_its_claim():
+    recs = _records({"base": (1.0, 4700.0), "ocp": (0.0, 5000.0), "rpb": (0.2, 4850.0), "pi-tuned": (0.5, 4760.0)})
+    g = gap_closed(recs)
+    assert g["scenario"] == "test"
+    assert g["cost"] == pytest.approx({"pi-tuned": 0.5, "rpb": 0.8})
+    assert g["v_dc_min"] == pytest.approx({"pi-tuned": 0.2, "rpb": 0.5})
+    claim = CLAIMS[-1]
+    ev = Evidence(Config(), FAULT, recs, gap=g)
+    assert claim.holds(ev) and "pi-tuned 50 %" in claim.measured(ev)
+    better = _records({"base": (1.0, 4700.0), "ocp": (0.0, 5000.0), "rpb": (0.2, 4850.0),
+                       "pi-tuned": (0.1, 4900.0)})
+    assert not claim.holds(Evidence(Config(), FAULT, better, gap=gap_closed(better)))
+    # without a bound on the test profile, the first fault is used; with neither, not measured
+    first = _records({"base": (1.0, 4700.0), "ocp": (0.0, 5000.0), "rpb": (0.2, 4850.0)}, "test_first")
+    assert gap_closed(recs[:1] + first)["scenario"] == "test_first"
+    assert gap_closed(recs[:1]) is None
+    assert check(Evidence(Config(), FAULT, recs[:1]), (claim,))[0].verdict == "not measured"
+    no_gap = _records({"base": (0.0, 5000.0), "ocp": (0.0, 5000.0), "rpb": (0.0, 5000.0)})
+    assert math.isnan(gap_closed(no_gap)["cost"]["rpb"])
