@@ -111,6 +111,8 @@ def format_report(r: dict[str, Any]) -> str:
     """Readable text of the report of :func:`ocp.tuning.analyse`."""
     lines = [f"closed loop (dq, exact Jacobians): max |eig| = {r['max_abs_eigenvalue']:.8f} "
              f"({'stable' if r['stable'] else 'UNSTABLE'})"]
+    if "gains" in r:
+        lines.insert(0, "gains: " + ", ".join(f"{k} = {v:.6g}" for k, v in r["gains"].items()))
     if "floquet" in r:
         f = r["floquet"]
         lines.append(f"Poincare map ({f['steps_per_period']} steps): max |multiplier| = "
@@ -165,10 +167,13 @@ def run_optimize(args: argparse.Namespace) -> int:
     bar = tqdm(total=settings.iterations, desc="tune --optimize", unit="it", dynamic_ncols=True,
                disable=args.json)
 
+    refused = [0]
+
     def progress(row: dict[str, Any]) -> None:
+        refused[0] += bool(row["refused"])
         bar.update()
         bar.set_postfix(cost=f"{row['train_cost']:.3g}", nom_v=f"{row['nominal_v']:.2f}",
-                        nom_w=f"{row['nominal_w']:.2f}", lr=f"{row['lr']:.2g}")
+                        nom_w=f"{row['nominal_w']:.2f}", lr=f"{row['lr']:.2g}", refused=refused[0])
 
     res = optimize_gains(cfg, settings, progress)
     bar.close()

@@ -23,7 +23,7 @@ before it is accepted (:func:`admissible`): dq eigenvalues inside the unit
 circle, Floquet multipliers, a phase margin of at least ``pm_min`` on every
 exact loop of :mod:`ocp.tuning`, and on every exact loop a step overshoot at
 most ``overshoot_slack`` points above and a rise time at most ``rise_ratio``
-times the start's. A refused step is halved towards the last accepted point;
+times the start's (plus one step). A refused step is halved towards the last accepted point;
 after ``max_halvings`` it is dropped and the step size halved. The result is
 the accepted iterate with the lowest objective, so it is never unstable,
 marginal or slower. Deterministic for a seed (a fixed fault subset; CasADi's
@@ -87,7 +87,7 @@ class OptimizeSettings:
         against 0.00167 with the paper's speed gains) and slowed its step (overshoot 11.6 -> 18.4 %)
     overshoot_slack : an accepted candidate's step overshoot on every exact loop is at most this many
         percentage points above the starting gains'
-    rise_ratio : ... and its rise time at most this many times theirs
+    rise_ratio : ... and its rise time at most this many times theirs, plus one step
     """
 
     iterations: int = 40
@@ -156,7 +156,8 @@ def admissible(cfg: Config, pm_min: float = 30.0, steps: tuple[dict[str, dict[st
     ``current_q``, ``dc``, ``speed``). With ``steps = (rows, slack, ratio)``
     (``rows`` of :func:`margin_rows` for the reference gains) also a step
     overshoot more than ``slack`` percentage points above the reference's, or a
-    rise time more than ``ratio`` times its.
+    rise time more than ``ratio`` times its plus one step ``h`` (a sampled step
+    rises in whole steps: the current loop's in three).
     """
     try:
         with warnings.catch_warnings():
@@ -184,9 +185,10 @@ def admissible(cfg: Config, pm_min: float = 30.0, steps: tuple[dict[str, dict[st
             if row["overshoot_pct"] > r0["overshoot_pct"] + slack:
                 reasons.append(f"{label} loop step overshoot {row['overshoot_pct']:.1f} % > "
                                f"{r0['overshoot_pct']:.1f} + {slack:g}")
-            if row["rise_time_s"] > ratio * r0["rise_time_s"]:
+            # a sampled step rises in whole steps (the current loop's in 3): one step more is allowed
+            if row["rise_time_s"] > ratio * r0["rise_time_s"] + cfg.drive.h * (1 + 1e-9):
                 reasons.append(f"{label} loop step rise time {row['rise_time_s']:.4g} s > {ratio:g} x "
-                               f"{r0['rise_time_s']:.4g}")
+                               f"{r0['rise_time_s']:.4g} + h")
     return reasons
 
 

@@ -244,9 +244,14 @@ def exact_loops(cfg: Config, lin: Linearization) -> dict[str, ct.StateSpace]:
     # only the PI path is the current loop's feedback. The DC loop acts through
     # the current loop, so it is opened (i* held) as usual for an inner loop.
     through_pi = a[:, [i_d, i_q]] - plant_current_jacobian(cfg, lin.z)
+    # holding i* means holding P*: every state's path into it is cut. b_dc / dP*/di_dc is the column of P*
+    # (i_dc enters the other states through P* only), the row of the p_ref output is its feedback. For the
+    # paper's cascade P* = i_dc v_ref, the row is v_ref e_k and this removes the i_dc path alone; with the
+    # load-power feedforward (controller.K_ff) P* also reads i_f and, through i_ff, w, v_dc and xi_w.
+    p_row = lin.row("p_ref")
     # without its P* path i_dc acts on nothing: drop the state, not just the path
     keep = [j for j in range(10) if j != k]
-    a_inner = (a - np.outer(b_dc, eye[k]))[np.ix_(keep, keep)]
+    a_inner = (a - np.outer(b_dc, p_row / p_row[k]))[np.ix_(keep, keep)]
     return {
         "current": _loop_at(a_inner, through_pi[keep, 0], eye[i_d][keep], h, "current_exact"),
         "current_q": _loop_at(a_inner, through_pi[keep, 1], eye[i_q][keep], h, "current_q_exact"),

@@ -89,3 +89,26 @@ def test_signals_function_carries_the_option(cfg, eta0, fault_d):
     k = 450
     s = np.asarray(signals_function(on)(run["eta"][k], np.zeros(2), fault_d[k])).ravel()
     assert np.allclose(s, run["signals"][k], rtol=1e-13, atol=1e-9)
+
+
+def test_linearisation_carries_the_feedforward(cfg, tmp_path, capsys):
+    """afe tune analyses the cascade with the option: the DC loop changes, the inner current loop holds P*."""
+    import warnings
+
+    from afe.cli import main
+    from ocp.tuning import analyse
+
+    on = cfg.replace(controller=replace(cfg.controller, K_ff=1.0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        r0, r1 = analyse(cfg).report["loops"], analyse(on).report["loops"]
+    assert abs(r1["dc"]["exact"]["phase_margin_deg"] - r0["dc"]["exact"]["phase_margin_deg"]) > 0.1
+    # i* held: the d and q loops of the inner current loop stay alike, as for the paper's cascade
+    assert r1["current"]["exact"]["phase_margin_deg"] == pytest.approx(
+        r1["current"]["exact_q"]["phase_margin_deg"], abs=0.5)
+    assert r1["current"]["exact"]["step"]["rise_time_s"] > 0
+    path = tmp_path / "ff.toml"
+    path.write_text("[controller]\nK_ff = 1.0\n")
+    assert main(["tune", "--config", str(path), "--no-plots", "--out", str(tmp_path / "t")]) == 0
+    assert "K_ff = 1\n" in capsys.readouterr().out
+    assert main(["tune", "--check", str(path)]) == 0
