@@ -119,7 +119,7 @@ def _gap_text(ev: Evidence) -> str:
     g = ev.gap
 
     def row(key: str) -> str:
-        return ", ".join(f"{name} {100 * v:.0f} %" for name, v in g[key].items())
+        return ", ".join(f"{name} {100 * v:.1f} %" for name, v in g[key].items())
 
     return f"`{g['scenario']}`; cost: {row('cost')}; v_dc min: {row('v_dc_min')}"
 

@@ -69,7 +69,7 @@ def test_gap_closed_and_its_claim():
     assert g["v_dc_min"] == pytest.approx({"pi-tuned": 0.2, "rpb": 0.5})
     claim = CLAIMS[-1]
     ev = Evidence(Config(), FAULT, recs, gap=g)
-    assert claim.holds(ev) and "pi-tuned 50 %" in claim.measured(ev)
+    assert claim.holds(ev) and "pi-tuned 50.0 %" in claim.measured(ev)
     better = _records({"base": (1.0, 4700.0), "ocp": (0.0, 5000.0), "rpb": (0.2, 4850.0),
                        "pi-tuned": (0.1, 4900.0)})
     assert not claim.holds(Evidence(Config(), FAULT, better, gap=gap_closed(better)))
