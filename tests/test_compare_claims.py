@@ -33,6 +33,7 @@ def holding() -> Evidence:
         onset_mg=(P.m_max, 0.6, 0.5, 0.55),
         realtime={"p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
                   "rpb_v_dc_min": 4851.0, "path": "generated C"},
+        gap={"scenario": "test", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
     )
 
 
@@ -57,6 +58,8 @@ FLIPS = [
     ("reaches its limit with rPB", "onset_mg", 1, P.m_max),
     ("reaches its limit with rPB", "onset_mg", 2, 0.6),
     ("computationally impractical", "realtime", "p95", 0.9 * P.h),
+    ("closes less of the gap", "gap", "v_dc_min", {"pi-tuned": 0.7, "rpb": 0.6}),
+    ("closes less of the gap", "gap", "cost", {"pi-tuned": 0.95, "rpb": 0.9}),
 ]
 
 
@@ -65,7 +68,7 @@ def _claim(words: str) -> int:
     return k
 
 
-def _set(ev: Evidence, field: str, key: str | int, value: float) -> Evidence:
+def _set(ev: Evidence, field: str, key: str | int, value: float | dict) -> Evidence:
     old = getattr(ev, field)
     new = tuple(value if i == key else v for i, v in enumerate(old)) if isinstance(old, tuple) \
         else {**old, key: value}
@@ -78,7 +81,8 @@ def test_every_claim_holds_on_the_holding_evidence_and_has_a_flip() -> None:
 
 
 @pytest.mark.parametrize("words, field, key, value", FLIPS)
-def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: str | int, value: float) -> None:
+def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: str | int,
+                                                  value: float | dict) -> None:
     k = _claim(words)
     verdicts = [c.verdict for c in check(_set(holding(), field, key, value))]
     assert verdicts[k] == "does not hold"
@@ -86,7 +90,8 @@ def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: s
     assert [v for i, v in enumerate(verdicts) if i != k] == ["holds"] * (len(CLAIMS) - 1)
 
 
-@pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg", "realtime"])
+@pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg", "realtime",
+                                   "gap"])
 def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
     claims = check(dataclasses.replace(holding(), **{field: None}))
     for c, d in zip(claims, CLAIMS):
