@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
@@ -12,6 +11,7 @@ from typing import Any
 from tqdm import tqdm
 
 from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite
+from ocp import jsonio
 from ocp.atomic import atomic_write
 from ocp.params import dumps_config, load_config, save_config
 from ocp.pi_optimize import LOOP_GAINS, OptimizeSettings, margin_rows, optimize_gains, set_costs
@@ -158,7 +158,7 @@ def run_optimize(args: argparse.Namespace) -> int:
     if args.check or args.bandwidth or args.damping or args.write:
         raise ValueError("--optimize combines with none of --check, --bandwidth, --damping, --write")
     cfg = config_from(args)
-    out = Path(args.out)
+    out = output_dir(args.out)
     gains_path, summary_path = out / "gains.toml", out / "summary.json"
     refuse_overwrite([gains_path, summary_path], args.force)
     settings = OptimizeSettings(iterations=args.iterations, n_faults=args.faults, seed=args.seed,
@@ -192,7 +192,6 @@ def run_optimize(args: argparse.Namespace) -> int:
         "costs_before": set_costs(cfg), "costs_after": set_costs(tuned),
         "history": res.history,
     }
-    out.mkdir(parents=True, exist_ok=True)
     header = (f"# afe tune --optimize{' --feedforward' if settings.feedforward else ''} --iterations "
               f"{settings.iterations} --faults {settings.n_faults} --seed {settings.seed} --loops "
               f"{','.join(settings.loops)}"
@@ -201,7 +200,7 @@ def run_optimize(args: argparse.Namespace) -> int:
               f"{summary['costs_after']['train_cost']:.4g}, held-out {summary['costs_before']['heldout_cost']:.4g} "
               f"-> {summary['costs_after']['heldout_cost']:.4g} ({res.seconds:.0f} s)\n")
     atomic_write(gains_path, lambda tmp: tmp.write_text(header + dumps_config(tuned, ["controller"])))
-    atomic_write(summary_path, lambda tmp: tmp.write_text(json.dumps(summary, indent=1)))
+    atomic_write(summary_path, lambda tmp: tmp.write_text(jsonio.dumps(summary, indent=1)))
     if args.json:
         print_json(summary)
     else:

@@ -12,7 +12,7 @@ from afe.cli import main
 from compare import controllers as registry
 from compare.claims import CLAIMS, Evidence, check, gap_closed
 from ocp.closed_loop import simulate
-from ocp.params import Config, DriveParams
+from ocp.params import Config
 from ocp.pi_optimize import admissible
 from ocp.pi_variants import TUNED, TUNED_FF, gains_file, run_pi_ff, run_pi_tuned, run_pi_tuned_ff
 from ocp.scenarios import balanced, disturbance, phase_drop
