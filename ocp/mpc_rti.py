@@ -82,6 +82,7 @@ import numpy as np
 from . import codegen
 from .backends import CASADI
 from .closed_loop import SIGNALS, signals_function, step
+from .frames import rotate
 from .per_unit import state_scale
 from .params import Config
 from .pi_cascade import norm2
@@ -138,9 +139,7 @@ def _held(cfg: Config, d_t: ca.MX, n: int) -> ca.MX:
     p = cfg.drive
     cols = []
     for k in range(n):
-        th = 2 * np.pi * p.f_grid * p.h * k
-        c, s = float(np.cos(th)), float(np.sin(th))
-        cols.append(ca.vertcat(d_t[0], c * d_t[1] - s * d_t[2], s * d_t[1] + c * d_t[2]))
+        cols.append(ca.vertcat(d_t[0], *rotate(d_t[1], d_t[2], p.w_grid * p.h * k)))
     return ca.horzcat(*cols)
 
 
