@@ -39,7 +39,12 @@ by ``rti.qp_solver`` (default ``daqp``, a dual active-set solver for dense QPs;
 the others of :data:`ocp.params.RTI_QP_SOLVERS` work too, those of
 :data:`NO_CODEGEN` on the Python path only; on a 500-step phase loss, loaded
 machine: daqp 114 us per step in C, osqp ~1 ms and 7 % failed QPs at its default
-accuracy, qrqp ~20 ms, qpoases 0.4-0.6 ms on the Python path). The initial-state
+accuracy, qrqp ~20 ms, qpoases 0.4-0.6 ms on the Python path). ``rti.qp_solver =
+"hpipm"`` instead solves the uncondensed multiple-shooting QP in its stage structure
+(:class:`_Sparse`; Python path only: the generated code of the wheel's HPIPM interface
+diverged in closed loop here, and around it the cold start is not short-circuited, which
+crashes HPIPM); from the same guess it gives the condensed QP's step to 1e-5 (its
+interior-point tolerance). The initial-state
 deviation enters the gradient and the row bounds linearly, so the feedback
 phase is one QP solve and a matrix-vector product.
 
@@ -96,8 +101,10 @@ _K_MRAW = SIGNALS.index("m_norm_raw")
 _BIG = 1e3
 #: largest constraint violation of an accepted QP solution (per unit)
 _FEAS_TOL = 1e-4
+#: QP solvers of the uncondensed (sparse, stage-structured) QP; the others get the condensed one
+SPARSE = ("hpipm",)
 #: QP solvers whose CasADi interface cannot be code generated: they run on the Python path
-NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs")
+NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs", "hpipm")  # hpipm: its generated code fails here (below)
 #: shared libraries of the CasADi wheel a generated QP call links against
 _LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": ()}
 
@@ -249,6 +256,135 @@ def _bounds(cfg: Config, lay: _Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, c
     return lb, ub, lbx, ubx
 
 
+class _Condensed:
+    """The condensed QP in ``[du, s]`` (dense solvers): ``mem`` = guess and the data of :func:`_prepare`."""
+
+    def __init__(self, cfg: Config, lay: _Layout):
+        self.cfg, self.lay, self.size = cfg, lay, lay.size
+        self.extra = ca.MX(0, 1)
+
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> ca.MX:
+        return self.lay.join(_prepare(self.cfg, self.lay, Z, U, D))
+
+    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``."""
+        n, q = self.lay.n, self.lay.split(mem)
+        dz0 = z0 - q["Z"][:, 0]
+        lb, ub, lbx, ubx = _bounds(self.cfg, self.lay, q["U"])
+        shift = q["b0"] + ca.mtimes(q["Ax"], dz0)
+        lba, uba = lb - shift, ub - shift
+        sol = _qp_solver(self.cfg, self.lay)(h=q["H"], g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba,
+                                             uba=uba, lbx=lbx, ubx=ubx)
+        x = sol["x"]
+        ax = ca.mtimes(q["A"], x)
+        viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
+        dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
+        return q["Z"], q["U"], ca.reshape(x[:NU * n], NU, n), ca.horzcat(dz0, ca.reshape(dz, NX, n)), viol
+
+
+class _Sparse:
+    """The uncondensed QP of multiple shooting, in the stage order HPIPM reads.
+
+    Variables ``[x_0, w_0, x_1, w_1, ..., x_N]`` with ``x_k = dz_k`` (10) and ``w_k = [du_k (2), s_v,
+    s_i]`` (the slacks of the state ``k+1``, so that the last stage has no input); per stage ``k < N``
+    the 10 dynamics rows ``A_k x_k + B_k du_k - x_{k+1} = -a_k`` and the 3 rows of the condensed QP
+    written in ``(x_k, w_k)``: v_dc and |i_g| at ``k+1`` through the linearised step, ``|m_b + u|``
+    at ``k``. ``x_0`` is fixed to the measured deviation by its bounds. ``mem`` holds the guess and
+    the nonzeros of the QP's matrices (their sparsity is fixed). No condensing: the preparation is
+    the stage linearisation alone; the QP solver exploits the stage structure.
+    """
+
+    NW = NU + NS
+
+    def __init__(self, cfg: Config, n: int):
+        self.cfg, self.n = cfg, n
+        self.extra = ca.MX(0, 1)
+        Z, U, D = ca.MX.sym("Z", NX, n + 1), ca.MX.sym("U", NU, n), ca.MX.sym("D", 3, n)
+        H, g, A, lba, uba = self._qp(Z, U, D)
+        self.sp_h, self.sp_a = H.sparsity(), A.sparsity()
+        self.parts = [("Z", NX * (n + 1)), ("U", NU * n), ("H", H.nnz()), ("g", g.numel()), ("A", A.nnz()),
+                      ("lba", lba.numel()), ("uba", uba.numel())]
+        self.size = sum(k for _, k in self.parts)
+
+    @property
+    def nw(self) -> int:
+        return NX * (self.n + 1) + self.NW * self.n
+
+    def _qp(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> tuple[ca.MX, ...]:
+        cfg, n, nw_k = self.cfg, self.n, NX + self.NW
+        p, w, r = cfg.drive, cfg.loss, cfg.rti
+        sc1 = state_scale(cfg)[1] / p.v_ref
+        zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
+        ip, Jiz = _current(cfg).map(n)(Z[:, 1:])
+        a = zn - Z[:, 1:]
+        e1 = ca.DM.zeros(1, NX)
+        e1[1] = sc1
+        q_x = 2 * w.alpha_nom * ca.mtimes(e1.T, e1)
+        h_w = ca.diag(ca.DM([2 * (r.u_weight + r.levenberg)] * NU + [2 * w.alpha_v, 2 * w.alpha_i]))
+        blocks, grads, rows, lbs, ubs = [], [], [], [], []
+        for k in range(n):
+            blocks += [q_x if k else ca.DM(NX, NX), h_w]
+            v_bar = Z[1, k] * sc1
+            grads += [2 * w.alpha_nom * (v_bar - 1.0) * e1.T if k else ca.DM.zeros(NX),
+                      ca.vertcat(2 * r.u_weight * U[:, k], 0.0, r.i_penalty)]
+            Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
+            jiz, jmz = Jiz[:, NX * k:NX * (k + 1)], Jmz[:, NX * k:NX * (k + 1)]
+            x_blk = ca.vertcat(Ak, sc1 * Ak[1, :], ca.mtimes(jiz, Ak), jmz)
+            w_blk = ca.vertcat(ca.horzcat(Bk, ca.MX(NX, NS)), ca.horzcat(sc1 * Bk[1, :], 1.0, ca.MX(1, 1)),
+                               ca.horzcat(ca.mtimes(jiz, Bk), ca.MX(1, 1), -1.0),
+                               ca.horzcat(Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NS)))
+            nxt_blk = ca.vertcat(-ca.DM.eye(NX), ca.DM(3, NX))
+            rows.append(ca.horzcat(ca.MX(NX + 3, nw_k * k), x_blk, w_blk, nxt_blk,
+                                   ca.MX(NX + 3, nw_k * (n - k - 1))))
+            v_next, i_next = Z[1, k + 1] * sc1, ip[k]
+            const = ca.vertcat(-a[:, k], -(v_next + sc1 * a[1, k]), -(i_next + ca.mtimes(jiz, a[:, k])), -m[k])
+            lbs.append(const + ca.vertcat(ca.DM.zeros(NX), 1.0 - p.band, -_BIG, -_BIG))
+            ubs.append(const + ca.vertcat(ca.DM.zeros(NX), 1.0 + p.band, r.i_limit, r.m_limit))
+        blocks.append(q_x)
+        v_bar = Z[1, n] * sc1
+        grads.append(2 * w.alpha_nom * (v_bar - 1.0) * e1.T)
+        H = ca.diagcat(*[ca.MX(b) for b in blocks])
+        return H, ca.vertcat(*grads), ca.vertcat(*rows), ca.vertcat(*lbs), ca.vertcat(*ubs)
+
+    def _split(self, mem: ca.MX) -> dict[str, ca.MX]:
+        out, k = {}, 0
+        for name, size in self.parts:
+            out[name] = mem[k:k + size]
+            k += size
+        return out
+
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> ca.MX:
+        H, g, A, lba, uba = self._qp(Z, U, D)
+        return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
+
+    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        cfg, n, r = self.cfg, self.n, self.cfg.rti
+        q = self._split(mem)
+        Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
+        dz0 = z0 - Z[:, 0]
+        big = ca.DM.ones(NX) * _BIG
+        lbx, ubx = [dz0], [dz0]
+        for k in range(n):
+            lbx += [ca.vertcat(-r.u_max - U[:, k], -_BIG, 0.0), -big]
+            ubx += [ca.vertcat(r.u_max - U[:, k], _BIG, _BIG), big]
+        lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
+        H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
+        opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
+                "inf": _BIG, "hpipm": {"iter_max": 30}}
+        sol = ca.conic("rti_qp", "hpipm", {"h": self.sp_h, "a": self.sp_a}, opts)(
+            h=H, g=q["g"], a=A, lba=q["lba"], uba=q["uba"], lbx=lbx, ubx=ubx)
+        x = sol["x"]
+        ax = ca.mtimes(A, x)
+        viol = ca.mmax(ca.vertcat(ax - q["uba"], q["lba"] - ax, x - ubx, lbx - x))
+        # the largest multiplier is an output of the step: HPIPM in an MX Function crashes when its
+        # multipliers are not used
+        self.extra = ca.mmax(ca.fabs(ca.vertcat(sol["lam_a"], sol["lam_x"])))
+        nw_k = NX + self.NW
+        xs = [x[nw_k * k:nw_k * k + NX] for k in range(n + 1)]
+        du = [x[nw_k * k + NX:nw_k * k + NX + NU] for k in range(n)]
+        return Z, U, ca.horzcat(*du), ca.horzcat(*xs), viol
+
+
 @dataclass(frozen=True)
 class RtiController:
     """The compiled pieces of one RTI configuration.
@@ -256,7 +392,7 @@ class RtiController:
     Attributes
     ----------
     step : ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok[2])`` (``ok = [QP accepted, its largest
-        constraint violation]``); ``d_in`` is the measured
+        constraint violation]``, for hpipm also its largest multiplier); ``d_in`` is the measured
         ``d_t`` (3) (causal) or ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) (oracle)
     init : ``rti_init(eta[10], d_in) -> mem``: the cold start (base-controller rollout)
     oracle : whether ``d_in`` is the true future
@@ -293,7 +429,8 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     sc = ca.DM(state_scale(cfg))
     eta = ca.MX.sym("eta", NX)
     d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else 3)
-    mem = ca.MX.sym("mem", lay.size)
+    size = _Sparse(cfg, n).size if cfg.rti.qp_solver in SPARSE else lay.size
+    mem = ca.MX.sym("mem", size)
     D = ca.reshape(d_in, 3, n + 1) if oracle else _held(cfg, d_in, n + 1)
     nxt = _next(cfg)
     z0 = eta / sc
@@ -306,40 +443,31 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
         return ca.horzcat(*zs), ca.MX(NU, n)
 
     # feedback
-    q = lay.split(mem)
-    dz0 = z0 - q["Z"][:, 0]
-    lb, ub, lbx, ubx = _bounds(cfg, lay, q["U"])
-    shift = q["b0"] + ca.mtimes(q["Ax"], dz0)
-    lba, uba = lb - shift, ub - shift
-    sol = _qp_solver(cfg, lay)(h=q["H"], g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba, uba=uba,
-                               lbx=lbx, ubx=ubx)
-    x = sol["x"]
-    ax = ca.mtimes(q["A"], x)
-    viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
+    form = _Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else _Condensed(cfg, lay)
+    Zb, Ub, du, dz, viol = form.feedback(mem, z0)
     i_meas = ca.sqrt(eta[2] ** 2 + eta[3] ** 2) / cfg.drive.i_max
     ok = ca.logic_and(viol <= _FEAS_TOL, i_meas <= cfg.rti.trust_i)  # false for NaN too
-    du = ca.reshape(x[:NU * n], NU, n)
-    u_new = q["U"] + du
+    u_new = Ub + du
     u_out = ca.if_else(ok, u_new[:, 0], ca.DM.zeros(NU))
-    dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
-    z_new = q["Z"] + ca.horzcat(dz0, ca.reshape(dz, NX, n))
+    z_new = Zb + dz
     # shift (warm start) or cold start, then the preparation of the next step
     z_tail = nxt(z_new[:, n], u_new[:, n - 1], D[:, n])
     z_warm = ca.horzcat(z_new[:, 1:], z_tail)
     u_warm = ca.horzcat(u_new[:, 1:], u_new[:, n - 1])
     z_cold, u_cold = cold(z0)
-    z_next = ca.if_else(ok, z_warm, z_cold[:, 1:], True)  # short-circuit: the rollout only on a fallback
+    # short-circuit (the rollout only on a fallback), except around HPIPM, which then crashes
+    z_next = ca.if_else(ok, z_warm, z_cold[:, 1:], cfg.rti.qp_solver not in SPARSE)
     u_next = ca.if_else(ok, u_warm, u_cold)
-    mem_next = lay.join(_prepare(cfg, lay, z_next, u_next, D[:, 1:]))
-    step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol)], ["eta", "d_in", "mem"],
+    mem_next = form.prepare(z_next, u_next, D[:, 1:])
+    step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol, form.extra)], ["eta", "d_in", "mem"],
                           ["u", "mem_next", "ok"])
     z_init, u_init = cold(z0)
-    init_fn = ca.Function("rti_init", [eta, d_in], [lay.join(_prepare(cfg, lay, z_init[:, :n + 1], u_init,
-                                                                       D[:, :n]))], ["eta", "d_in"], ["mem"])
+    init_fn = ca.Function("rti_init", [eta, d_in], [form.prepare(z_init[:, :n + 1], u_init, D[:, :n])],
+                          ["eta", "d_in"], ["mem"])
     libs = _LIBS.get(cfg.rti.qp_solver, ())
     so = codegen.compile_function(step_fn, libs) \
         if cfg.rti.codegen and cfg.rti.qp_solver not in NO_CODEGEN else None
-    return RtiController(cfg, n, oracle, step_fn, init_fn, lay.size, so, libs)
+    return RtiController(cfg, n, oracle, step_fn, init_fn, form.size, so, libs)
 
 
 def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,

@@ -364,8 +364,9 @@ class MpcParams(_Section):
                          "does not drift along the flat directions of the loss")
 
 
-#: QP solvers of the CasADi wheel that ``mpc-rti`` can use on its condensed (dense) QP
-RTI_QP_SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "piqp", "qrqp", "highs")
+#: QP solvers of the CasADi wheel that ``mpc-rti`` can use: hpipm on the sparse (stage-structured) QP, the
+#: others on the condensed (dense) one
+RTI_QP_SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "piqp", "qrqp", "highs", "hpipm")
 
 
 @dataclass(frozen=True)
@@ -374,7 +375,8 @@ class RtiParams(_Section):
 
     _section = "rti"
     horizon: int = _f(10, "posint", "prediction steps (multiple shooting)")
-    qp_solver: str = _f("daqp", "str", "solver of the condensed QP: " + ", ".join(RTI_QP_SOLVERS))
+    qp_solver: str = _f("daqp", "str", "QP solver: hpipm on the sparse QP, the others on the condensed one: "
+                        + ", ".join(RTI_QP_SOLVERS))
     u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")
     levenberg: float = _f(3e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
                           "Gauss-Newton Hessian (the change of u per iteration)")

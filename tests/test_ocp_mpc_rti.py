@@ -67,3 +67,16 @@ def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
     c = cfg.replace(rti=dataclasses.replace(cfg.rti, python_steps=7))  # a configuration not built before
     tr = mpc_rti_rollout(c, phase_drop(60, 10, 50, 1.0), eta0, oracle=False)
     assert not bool(tr["c_path"]) and "step_time_c" not in tr and tr["step_time"].shape == (60,)
+
+
+def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
+    """One step from the same guess: the uncondensed QP (hpipm) and the condensed one (daqp) agree."""
+    d = np.array([0.0, 0.4 * cfg.drive.V_g, 0.0])  # a deep symmetric sag: the QP has work to do
+    us = []
+    for solver in ("daqp", "hpipm"):
+        ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False)), False)
+        u, _, ok = ctl.step(eta0, d, ctl.init(eta0, d))
+        assert float(ok[0]) == 1.0
+        us.append(np.asarray(u).ravel())
+    assert np.abs(us[0]).max() > 1e-3
+    assert np.abs(us[0] - us[1]).max() <= 1e-5 * max(1.0, np.abs(us[0]).max())
