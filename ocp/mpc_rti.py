@@ -42,8 +42,9 @@ machine: daqp 114 us per step in C, osqp ~1 ms and 7 % failed QPs at its default
 accuracy, qrqp ~20 ms, qpoases 0.4-0.6 ms on the Python path). ``rti.qp_solver =
 "hpipm"`` instead solves the uncondensed multiple-shooting QP in its stage structure
 (:class:`_Sparse`; Python path only: the generated code of the wheel's HPIPM interface
-diverged in closed loop here, and around it the cold start is not short-circuited, which
-crashes HPIPM); from the same guess it gives the condensed QP's step to 1e-5 (its
+reports a failed solve on QPs that its Python interface solves in 6 iterations, and its
+generated code then aborts the whole step; around HPIPM the cold start is not
+short-circuited, which crashes it); from the same guess it gives the condensed QP's step to 1e-5 (its
 interior-point tolerance). The initial-state
 deviation enters the gradient and the row bounds linearly, so the feedback
 phase is one QP solve and a matrix-vector product.
