@@ -211,6 +211,12 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
     pair = {k: v for k, v in trajs.get("test", {}).items()
             if k in (registry.reference().name, claim_table.PAPER_CONTROLLER)}
     figs: list[tuple[str, Path]] = []
+
+    def failed(scenario: str) -> str:
+        """A caption's note on the runs of ``scenario`` that failed (they have no trajectory to draw)."""
+        names = [r["controller"] for r in _by(records, scenario=scenario) if "error" in r]
+        return f" ({', '.join(names)}: failed, not shown)" if names else ""
+
     if pair:
         figs += [("v_dc with and without rPB, test profile", figures.fig_vdc(pair, cfg, figdir / "vdc_test.png")),
                  ("abs(i_g) with rPB (base for reference), test profile",
@@ -221,8 +227,9 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
                   figures.fig_modulation(pair, cfg, f1, figdir / "mg_fault1.png")),
                  ("all states, first 1.5 s (paper appendix)",
                   figures.fig_full_state(pair, cfg, figdir / "full_state.png"))]
+        figs = [(cap + failed("test"), path) for cap, path in figs]
     if len(trajs.get("test_first", {})) > 1:
-        figs.append(("every controller and the OCP bound, first fault of the test profile",
+        figs.append(("every controller and the OCP bound, first fault of the test profile" + failed("test_first"),
                      figures.fig_bound_traces(trajs["test_first"], cfg, figdir / "bound_traces.png")))
     held = {}
     for c in _controllers(records):
@@ -230,9 +237,11 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
         failed = sum("error" in r for r in rs)
         held[f"{c} ({failed} failed)" if failed else c] = np.array([r["metrics"].get("cost", math.nan) for r in rs
                                                                     if "error" not in r])
+    gone = [c for c, v in held.items() if not len(v)]  # every run of theirs failed
     held = {c: v for c, v in held.items() if len(v)}
     if held:
-        figs.append(("cost over the held-out faults per controller",
+        figs.append(("cost over the held-out faults per controller"
+                     + (f" ({', '.join(gone)}: failed, not shown)" if gone else ""),
                      figures.fig_cost_distribution(held, figdir / "cost_heldout.png")))
     ratios = bound_ratios(records)
     if ratios:

@@ -9,7 +9,7 @@ import torch
 
 from afe.cli import main
 from afe.common import print_json
-from compare.report import _family_summary, _headline, _spectrum_table
+from compare.report import _family_summary, _figures, _headline, _spectrum_table
 from compare.scenarios import family
 from compare.suite import Task, _guarded_task, _runner_path
 from ocp.closed_loop import DivergedError, simulate
@@ -96,6 +96,15 @@ def test_suite_shows_a_diverged_run_as_failed():
     assert "| base | failed |" in _headline([record], sc.name, Config())
     assert "| heldout | base | 1 | 1 |" in _family_summary([record])
     assert "| base | failed |" in _spectrum_table([record], sc.name)
+
+
+def test_figure_captions_name_a_failed_run(cfg, eta0, tmp_path):
+    test = family(cfg, "test")[0]
+    base = simulate(cfg, eta0, disturbance(test.profile, cfg.drive))
+    ok = {"controller": "base", "scenario": "test", "family": "test", "metrics": trajectory_metrics(base, cfg)}
+    bad = {"controller": "rpb", "scenario": "test", "family": "test", "metrics": {}, "error": "DivergedError: ..."}
+    figs = _figures([ok, bad], {"test": {"base": base}}, cfg, test.profile, tmp_path)
+    assert figs and all(cap.endswith("(rpb: failed, not shown)") for cap, _ in figs)
 
 
 def test_json_output_is_strict(capsys):
