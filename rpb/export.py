@@ -140,8 +140,10 @@ def rollout_c(model: RpbModel, cfg: Config, profile: Profile, eta0: np.ndarray,
               plant_cfg: Config | None = None) -> dict[str, np.ndarray] | None:
     """The IMC loop with the generated-C controller, one step at a time; None without a C compiler.
 
-    Returns ``eta`` (T+1, 10), ``u`` (T, 2) and ``step_time`` (T,) s (the C controller calls,
-    through ``ctypes``), for comparison with the CasADi rollout of :func:`run_rpb`.
+    Returns ``eta`` (T+1, 10), ``u`` (T, 2), the controller's inputs ``hat`` (T, 10) and ``x``
+    (T, n) at each step, ``d``, ``d_nom`` (T, 3), ``sigma`` (T,) and ``step_time`` (T,) s (the C
+    controller calls, through ``ctypes``), for comparison with the CasADi rollout of
+    :func:`run_rpb` and with the torch step.
     """
     cf = controller_c(model, cfg)
     if cf is None:
@@ -154,9 +156,11 @@ def rollout_c(model: RpbModel, cfg: Config, profile: Profile, eta0: np.ndarray,
     eta = np.zeros((T + 1, 10))
     eta[0] = np.asarray(eta0, dtype=float).reshape(10)
     u = np.zeros((T, 2))
+    hat, x = np.zeros((T, 10)), np.zeros((T, model.ren.n_states))
     step_time = np.zeros(T)
     cf.inputs[1][:] = eta[0]
     for t in range(T):
+        hat[t], x[t] = cf.inputs[1], cf.inputs[2]
         t0 = time.perf_counter()
         cf.inputs[0][:] = eta[t]
         cf.inputs[3][:], cf.inputs[4][:], cf.inputs[5][:] = d[t], d_nom[t], sigma[t]
@@ -166,7 +170,7 @@ def rollout_c(model: RpbModel, cfg: Config, profile: Profile, eta0: np.ndarray,
         cf.swap(1, 2)  # hat_next -> hat
         step_time[t] = time.perf_counter() - t0
         eta[t + 1] = np.asarray(plant(eta[t], u[t], d[t])).ravel()
-    return {"eta": eta, "u": u, "step_time": step_time}
+    return {"eta": eta, "u": u, "hat": hat, "x": x, "d": d, "d_nom": d_nom, "sigma": sigma, "step_time": step_time}
 
 
 def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,

@@ -1,4 +1,5 @@
-"""The CasADi rebuild gives the torch controller's u and trajectory to 1e-9 relative (float64)."""
+"""The CasADi rebuild gives the torch controller's u and trajectory to 1e-9 relative (float64); the generated C gives
+the CasADi u to 1e-12 over a fault and the torch step's u on the same inputs to 1e-12 relative."""
 
 import numpy as np
 import pytest
@@ -30,7 +31,12 @@ def test_torch_and_casadi_agree_over_a_fault(eta0, gamma):
     assert np.all(res["step_time"] > 0)
 
 
-def test_generated_c_gives_the_casadi_u_over_a_fault(eta0):
+def _rows(a: np.ndarray) -> torch.Tensor:
+    """(T, k) -> the feature-major (k, T) tensor of the torch step."""
+    return torch.tensor(np.asarray(a, dtype=float).T)
+
+
+def test_generated_c_gives_the_casadi_and_torch_u_over_a_fault(eta0):
     from ocp import codegen
     from rpb.export import rollout_c
 
@@ -45,3 +51,10 @@ def test_generated_c_gives_the_casadi_u_over_a_fault(eta0):
     assert np.abs(res["u"] - ref["u"]).max() <= 1e-12
     assert np.abs(res["eta"] - ref["eta"]).max(axis=0).max() <= 1e-9
     assert ref["step_time_c"].shape == (600,) and np.all(ref["step_time_c"] > 0)
+    # the torch step, on the controller inputs of every step at once (a batch of 600), gives the same u
+    step = make_step(cfg)
+    with torch.no_grad():
+        _, _, _, u_t, _ = step(_rows(res["eta"][:-1]), _rows(res["hat"]), _rows(res["x"]), _rows(res["d"])[None],
+                               _rows(res["d_nom"])[None], _rows(res["sigma"][:, None])[None],
+                               model.ren.matrices().as_tuple(), tuple(model.mlp.params()))
+    assert np.abs(u_t[0].numpy().T - res["u"]).max() <= 1e-12 * np.abs(res["u"]).max()
