@@ -168,9 +168,10 @@ register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color",
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
                     costly=True))
 register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), costly=True, role="bound"))
-register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),)))
+register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),),
+                    options=("path",)))
 register(Controller("mpc-rti-oracle", "ocp.mpc_rti:run_mpc_rti_oracle", "NMPC (RTI, oracle)",
-                    (("color", "tab:brown"),)))
+                    (("color", "tab:brown"),), options=("path",)))
 # classical baselines beyond the paper's gains (ocp.pi_variants)
 register(Controller("pi-ff", "ocp.pi_variants:run_pi_ff", "PI + load-power feedforward",
                     (("color", "tab:olive"), ("ls", "-.")), depends=("ocp",)))

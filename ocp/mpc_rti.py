@@ -564,12 +564,12 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
 
 
 def run_mpc_rti(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                **_: Any) -> dict[str, np.ndarray]:
+                path: str = "auto", **_: Any) -> dict[str, np.ndarray]:
     """Causal RTI NMPC (measured grid-voltage phasor held in its rotating frame); see :func:`mpc_rti_rollout`."""
-    return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg)
+    return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg, path=path)
 
 
 def run_mpc_rti_oracle(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                       **_: Any) -> dict[str, np.ndarray]:
+                       path: str = "auto", **_: Any) -> dict[str, np.ndarray]:
     """Oracle RTI NMPC (knows the future grid voltage); see :func:`mpc_rti_rollout`."""
-    return mpc_rti_rollout(cfg, profile, eta0, oracle=True, plant_cfg=plant_cfg)
+    return mpc_rti_rollout(cfg, profile, eta0, oracle=True, plant_cfg=plant_cfg, path=path)
