@@ -22,6 +22,7 @@ from ocp.params import Config
 from ocp.scenarios import Profile
 
 from . import controllers as registry
+from .gaps import bound_check
 from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
 
 __all__ = ["PAPER_CONTROLLER", "CLASSICAL", "Claim", "ClaimDef", "Evidence", "gap_closed", "gather", "CLAIMS",
@@ -64,6 +65,7 @@ class Evidence:
         and quality (``v_dc_min``, ``time_above_i_max``) and rPB's ``rpb_v_dc_min`` on
         :data:`REALTIME_SCENARIO`, from the records
     gap : :func:`gap_closed` on the test profile (or, where the bound lacks it, on ``test_first``)
+    bounds : :func:`compare.gaps.bound_check` of the records, where the run has OCP bounds
     """
 
     cfg: Config
@@ -80,6 +82,7 @@ class Evidence:
     onset_mg: tuple[float, float, float, float] | None = None
     realtime: dict[str, Any] | None = None
     gap: dict[str, Any] | None = None
+    bounds: dict[str, Any] | None = None
 
 
 #: the classical baselines whose share of the gap to the bound is set against rPB's
@@ -133,7 +136,9 @@ def _classical_short(ev: Evidence) -> bool:
 
 def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
     """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
-    ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records))
+    check = bound_check(records)
+    ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records),
+                  bounds=check if check["n"] else None)
     base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
     f1, f2 = profile.faults[0], profile.faults[1]
     win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
@@ -280,6 +285,13 @@ CLAIMS: tuple[ClaimDef, ...] = (
     ClaimDef("a fault-tuned PI cascade (with load-power feedforward) closes less of the gap between the base "
              "controller and the OCP bound than rPB (share closed, as cost and as v_dc min)", ("gap",),
              _gap_text, _classical_short),
+    ClaimDef("the OCP bound is at or below every controller on every scenario (a check of this framework, not "
+             "a paper claim)", ("bounds",),
+             lambda ev: f"{ev.bounds['n']} scenarios with a bound; {len(ev.bounds['resolved'])} re-solved from a "
+                        f"controller's run that beat the first solve; a controller still below it on "
+                        f"{len({b[0] for b in ev.bounds['beaten']})}"
+                        + (f" ({', '.join(sorted({b[0] for b in ev.bounds['beaten']}))})" if ev.bounds["beaten"] else ""),
+             lambda ev: not ev.bounds["beaten"]),
 )
 
 

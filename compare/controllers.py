@@ -167,7 +167,7 @@ register(Controller("rpb", "rpb.export:run_rpb", "rPB", (("color", "tab:orange")
 register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True))
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
                     costly=True))
-register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), costly=True, role="bound"))
+register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), role="bound"))
 register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),),
                     options=("path",)))
 register(Controller("mpc-rti-oracle", "ocp.mpc_rti:run_mpc_rti_oracle", "NMPC (RTI, oracle)",

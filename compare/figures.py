@@ -23,7 +23,7 @@ from . import controllers as registry  # noqa: E402
 from .metrics import PEAKS_HZ, amplitude_spectrum, modulation_norm  # noqa: E402
 
 __all__ = ["fig_vdc", "fig_ig", "fig_spectra", "fig_modulation", "fig_full_state", "fig_bound_traces",
-           "fig_cost_distribution", "fig_bound_ratio"]
+           "fig_cost_distribution", "fig_bound_gap"]
 
 Trajs = dict[str, dict[str, np.ndarray]]
 
@@ -186,19 +186,29 @@ def fig_cost_distribution(costs: dict[str, np.ndarray], path: Path, floor: float
     return _save(fig, path)
 
 
-def fig_bound_ratio(ratios: dict[str, dict[str, float]], path: Path) -> Path:
-    """Cost of each controller over the OCP bound, per scenario (bars, log axis; 1 is optimal)."""
-    scen = sorted({s for r in ratios.values() for s in r})
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(scen)), 4))
-    width = 0.8 / max(len(ratios), 1)
-    for i, (name, r) in enumerate(ratios.items()):
-        x = np.arange(len(scen)) + i * width
+def fig_bound_gap(gaps: dict[str, dict[str, tuple[float, float]]], family: dict[str, str], path: Path,
+                  floor: float = 1e-12) -> Path:
+    """Cost of each controller above the OCP bound, per scenario grouped by family: the ratio (top, log
+    axis; 1 is the bound) and the difference (bottom, log axis floored at ``floor``)."""
+    scen = sorted({s for g in gaps.values() for s in g}, key=lambda s: (list(dict.fromkeys(family.values()))
+                                                                        .index(family[s]), s))
+    x = {s: i for i, s in enumerate(scen)}
+    fig, axes = plt.subplots(2, 1, figsize=(11, 6), sharex=True)
+    for name, g in gaps.items():
         style = _style(name)
-        ax.bar(x, [r.get(s, np.nan) for s in scen], width, label=style["label"], color=style.get("color"))
-    ax.axhline(1.0, color="k", lw=0.8)
-    ax.set_xticks(np.arange(len(scen)) + 0.4 - width / 2, scen, rotation=20, fontsize=8)
-    ax.set_yscale("log")
-    ax.set_ylabel("cost / OCP bound")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, axis="y")
+        xs = [x[s] for s in g]
+        axes[0].plot(xs, [v[1] for v in g.values()], ".", ms=4, label=style["label"], color=style.get("color"))
+        axes[1].plot(xs, [max(v[0], floor) for v in g.values()], ".", ms=4, color=style.get("color"))
+    axes[0].axhline(1.0, color="k", lw=0.8)
+    for ax, label in ((axes[0], "cost / OCP bound"), (axes[1], f"cost - OCP bound (floored at {floor:g})")):
+        ax.set_yscale("log")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3, axis="y")
+    starts = [i for i, s in enumerate(scen) if i == 0 or family[s] != family[scen[i - 1]]]
+    for ax in axes:
+        for i in starts[1:]:
+            ax.axvline(i - 0.5, color="0.6", lw=0.8)
+    axes[1].set_xticks([(a + b - 1) / 2 for a, b in zip(starts, [*starts[1:], len(scen)])],
+                       [family[scen[i]] for i in starts], rotation=20, fontsize=8)
+    axes[0].legend(fontsize=8, ncol=4)
     return _save(fig, path)

@@ -58,17 +58,15 @@ def choose(spec: str | None, options: dict[str, dict[str, Any]]) -> tuple[list[s
 def build_tasks(cfg: Config, controllers: list[str], specs: str, costly: str) -> list[Task]:
     """One task per (controller, scenario): the costly controllers on ``costly``, the others on ``specs``.
 
-    The bound is computed on the model, so it is left out of the model-mismatch scenarios.
+    The bound runs wherever the cheap controllers do; on a model-mismatch scenario it is solved on
+    the mismatched plant (:mod:`compare.suite`).
     """
     cheap_sc = select(cfg, specs.split(","))
     costly_sc = select(cfg, costly.split(","))
     tasks = []
     for name in controllers:
         c = registry.get(name)
-        for sc in costly_sc if c.costly else cheap_sc:
-            if c.role == "bound" and sc.plant:
-                continue
-            tasks.append(Task(name, sc))
+        tasks += [Task(name, sc) for sc in (costly_sc if c.costly else cheap_sc)]
     return tasks
 
 
@@ -93,7 +91,7 @@ def notes(controllers: list[str], specs: str, costly_specs: str) -> list[str]:
             f"suite within 10 minutes on 2 cores. The others run on `{specs}`.",
             "Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
             "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
-            "is not computed for them.",
+            "is solved on the mismatched plant (the best any controller could do knowing the true plant).",
             "Residuals compare each run with the base controller's run on the same scenario; "
             "`residual_v_dc` is the largest difference over the last grid period of the horizon. The base "
             "controller needs about a second to bring v_dc back after a deep fault, so on the 2000-step "

@@ -27,9 +27,10 @@ from . import claims as claim_table
 from . import controllers as registry
 from . import figures
 from .claims import Claim
+from .gaps import bound_check, bound_gaps
 from .scenarios import FIRST_FAULT_RECOVERY
 
-__all__ = ["metrics_table", "bound_ratios", "write_report", "REPORT_FILES"]
+__all__ = ["metrics_table", "write_report", "REPORT_FILES"]
 
 REPORT_FILES = ("report.md", "metrics.csv", "metrics.json")
 Trajs = dict[str, dict[str, np.ndarray]]
@@ -182,26 +183,51 @@ def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
                       "650 Hz [A]", "THD"], rows)
 
 
-def bound_ratios(records: list[dict[str, Any]]) -> dict[str, dict[str, float]]:
-    """``cost(controller) / cost(OCP bound)`` per scenario where the bound exists, by controller."""
+def _q(x: np.ndarray, q: float) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.percentile(x, q)) if x.size else math.nan
+
+
+def _gap_table(records: list[dict[str, Any]], gaps: dict[str, dict[str, tuple[float, float]]]) -> str:
+    """Per family and controller: median, p90, max of the cost above the bound, as a difference and a ratio."""
+    family = {r["scenario"]: r["family"] for r in records}
+    rows = []
+    for fam in [*dict.fromkeys(family.values()), "all"]:
+        for c, g in gaps.items():
+            vals = [v for s, v in g.items() if fam in ("all", family[s])]
+            if not vals:
+                continue
+            diff, ratio = np.array([v[0] for v in vals]), np.array([v[1] for v in vals])
+            rows.append([fam, registry.REGISTRY[c].label if c in registry.REGISTRY else c, len(vals),
+                         *[_q(diff, q) for q in (50, 90, 100)], *[_q(ratio, q) for q in (50, 90, 100)]])
+    return _md_table(["family", "controller", "n", "cost - bound median", "p90", "max", "cost / bound median",
+                      "p90", "max"], rows)
+
+
+def _check_table(records: list[dict[str, Any]]) -> str:
+    """Per family: the bounds, their Ipopt status, the re-solves and the controllers still below them."""
     ocp = registry.bound().name
-    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in _by(records, controller=ocp)}
-    out: dict[str, dict[str, float]] = {}
-    for r in records:
-        if r["controller"] != ocp and bound.get(r["scenario"], math.nan) > 0:
-            cost = r["metrics"].get("cost", math.nan)
-            out.setdefault(r["controller"], {})[r["scenario"]] = cost / bound[r["scenario"]]
-    return out
+    check = bound_check(records)
+    rows = []
+    for fam in dict.fromkeys(r["family"] for r in _by(records, controller=ocp)):
+        rs = _by(records, controller=ocp, family=fam)
+        names = {r["scenario"] for r in rs}
+        costs = np.array([r["metrics"].get("cost", math.nan) for r in rs], dtype=float)
+        ok = sum(bool(r.get("bound", {}).get("success")) for r in rs)
+        rows.append([fam, len(rs), f"{ok} of {len(rs)}", sum(s in names for s in check["resolved"]),
+                     len({b[0] for b in check["beaten"] if b[0] in names}), _q(costs, 50), _q(costs, 100),
+                     "yes" if any(r.get("bound", {}).get("on_plant") for r in rs) else "no"])
+    return _md_table(["family", "scenarios", "Ipopt succeeded", "re-solved from a controller",
+                      "a controller still below", "bound median", "bound max", "on the mismatched plant"], rows)
 
 
-def _ratio_table(records: list[dict[str, Any]], ratios: dict[str, dict[str, float]]) -> str:
-    scen = sorted({s for r in ratios.values() for s in r})
-    bound_runs = _by(records, controller=registry.bound().name)
-    bound = {r["scenario"]: r["metrics"].get("cost", math.nan) for r in bound_runs}
-    status = {r["scenario"]: r.get("bound", {}).get("status", "-") for r in bound_runs}
-    rows = [["OCP bound (cost)", *[bound[s] for s in scen]], ["Ipopt status", *[status[s] for s in scen]]]
-    rows += [[f"{c} / bound", *[r.get(s, math.nan) for s in scen]] for c, r in ratios.items()]
-    return _md_table(["", *scen], rows)
+def _resolved_table(records: list[dict[str, Any]]) -> str:
+    rows = [[r["scenario"], b.get("beaten_by", ""), b.get("resolved_from", ""), b.get("first_status", ""),
+             b.get("first_cost", math.nan), b.get("resolved_status", ""), b.get("resolved_cost", math.nan),
+             b.get("kept", "")]
+            for r in _by(records, controller=registry.bound().name) for b in [r.get("bound", {})] if b.get("resolved")]
+    return _md_table(["scenario", "controllers below the first solve", "re-solved from", "first status",
+                      "first cost", "re-solve status", "re-solve cost", "kept"], rows)
 
 
 def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config, test: Profile,
@@ -243,10 +269,11 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
         figs.append(("cost over the held-out faults per controller"
                      + (f" ({', '.join(gone)}: failed, not shown)" if gone else ""),
                      figures.fig_cost_distribution(held, figdir / "cost_heldout.png")))
-    ratios = bound_ratios(records)
-    if ratios:
-        figs.append(("cost over the OCP bound per scenario",
-                     figures.fig_bound_ratio(ratios, figdir / "bound_ratio.png")))
+    gaps = bound_gaps(records)
+    if gaps:
+        family = {r["scenario"]: r["family"] for r in records}
+        figs.append(("cost over the OCP bound per scenario, every family",
+                     figures.fig_bound_gap(gaps, family, figdir / "bound_gap.png")))
     return figs
 
 
@@ -261,18 +288,29 @@ def _csv_text(records: list[dict[str, Any]]) -> str:
 
 
 def _bound_section(records: list[dict[str, Any]]) -> list[str]:
-    ratios = bound_ratios(records)
-    if not ratios:
+    gaps = bound_gaps(records)
+    if not gaps:
         return []
+    check = bound_check(records)
     md = ["## Cost over the OCP bound\n",
-          "The bound is the cost of the optimal offset `u` (the input rPB acts on) replayed on the exact "
-          "closed loop. Where it is near zero the ratios are large whatever the controller; the costs "
-          "themselves are in the tables above and in `metrics.csv`.\n", _ratio_table(records, ratios), ""]
-    below = sorted({f"{c} on {s}" for c, r in ratios.items() for s, v in r.items() if v < 1.0})
-    if below:
-        md += [f"A ratio below 1 ({', '.join(below)}) means that the bound is not the global optimum there: "
-               "the OCP is a non-convex NLP and Ipopt returns a local solution to a tolerance, so it is an "
-               "upper estimate of the best achievable cost rather than a certified lower bound.\n"]
+          "The bound is the cost of the optimal offset `u` (the input rPB acts on, unrestricted) replayed on "
+          "the exact closed loop, solved on each scenario's plant (for model mismatch the mismatched one: the "
+          "best any controller could do knowing the true plant). Each bound is checked against every "
+          "controller's run on its scenario: where one costs less, the bound is solved again warm-started "
+          "from that controller's run, and the lower of the two is reported with the Ipopt status of both. "
+          "The OCP is a non-convex NLP and Ipopt returns a local solution to a tolerance, so the bound is the "
+          "best cost found, not a certified lower bound.\n", _check_table(records), ""]
+    if check["resolved"]:
+        md += ["Re-solved bounds:\n", _resolved_table(records), ""]
+    if check["beaten"]:
+        md += ["**A controller is still below the reported bound** on: " + ", ".join(
+            f"{s} ({c}: {_fmt(cost)} < {_fmt(b)})" for s, c, cost, b in check["beaten"]) + ".\n"]
+    if check["failed"]:
+        md += ["Bounds without a successful Ipopt status: " + ", ".join(f"{s} ({st})" for s, st in check["failed"])
+               + "; `afe bounds --resume` solves them again.\n"]
+    md += ["Cost above the bound per family (the difference is the honest measure where the bound is near "
+           "zero, as on shallow faults, which makes the ratio large whatever the controller):\n",
+           _gap_table(records, gaps), ""]
     return md
 
 

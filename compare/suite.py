@@ -209,36 +209,72 @@ def _guarded_task(cfg: Config, task: Task, options: dict[str, Any] | None, runne
         return _record(task, {}, math.nan, error=f"{type(exc).__name__}: {exc}"), None
 
 
-def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
-                 progress: bool, worker_timeout: float) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
-    """The OCP bound of each scenario from :func:`ocp.bounds.bound_profiles` (cached, computed when missing).
+def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None, progress: bool,
+                 worker_timeout: float, peers: Callable[[Task], dict[str, tuple[float, Callable[[], Any]]]]
+                 ) -> Iterator[tuple[Task, dict[str, Any], dict[str, np.ndarray] | None]]:
+    """The OCP bound of each scenario from :func:`ocp.bounds.bound_profiles`, checked against the controllers.
 
-    The metrics are those of the optimal ``u`` replayed on the exact closed loop
-    (its cost is the bound); a failed solve is flagged in ``bound.success`` and
-    one without a trajectory has no metrics.
+    The bound is solved on the scenario's plant (for model mismatch: the mismatched one, i.e. the
+    best any controller could do knowing the true plant), cached by :mod:`ocp.bounds`. Its metrics
+    are those of the optimal ``u`` replayed on the exact closed loop (its cost is the bound). Each
+    bound is then checked against ``peers(task)`` (``{controller: (cost, trajectory loader)}`` of the
+    closed-loop runs on the same scenario, :func:`ocp.bounds.check_bound`): where a controller's cost
+    is below it, it is re-solved warm-started from that controller's run and the lower of the two is
+    kept, with both statuses in ``bound``. A failed solve is flagged in ``bound.success``; one without
+    a trajectory has no metrics.
     """
     if not tasks:
         return
     bounds = importlib.import_module(registry.bound().runner)
-    if any(t.scenario.plant for t in tasks):
-        raise ValueError("the OCP bound is computed on the model; drop mismatch scenarios from its selection")
-    sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers,
-                                 scheduler=scheduler, progress=progress, worker_timeout=worker_timeout)
-    for task, sol in zip(tasks, sols):
-        if sol.get("lost"):  # its worker was lost: a failed run, retried next time
-            yield task, _record(task, {}, math.nan, error=sol["status"]), None
-            continue
-        # the solver's own figures (status, NLP cost, smoothing gap, ...) next to the replay's metrics
-        extra = {k: v for k, v in sol.items() if isinstance(v, (bool, int, float, str)) and k != "trajectory"}
-        traj = None
-        metrics: dict[str, float] = {}
-        if sol.get("trajectory"):
-            full = bounds.load_trajectory(sol)
-            traj = {k: full[k] for k in ("eta", "u", "d", "signals")}
-            _, base = _base_trajectory(cfg, task.scenario)
-            metrics = scenario_metrics(traj, cfg, task.scenario.fault, base, task.scenario.settled_after)
-        record = _record(task, metrics, float(sol.get("solve_time", math.nan)), bound=extra)
-        yield task, record, traj if task.scenario.name in TRAJ_SCENARIOS else None
+    groups: dict[tuple, list[Task]] = {}
+    for t in tasks:  # one bound_profiles call per plant
+        groups.setdefault(t.scenario.plant, []).append(t)
+    for group in groups.values():
+        plant = group[0].scenario.plant_cfg(cfg) or cfg
+        sols = bounds.bound_profiles(plant, [t.scenario.profile for t in group], workers=workers,
+                                     scheduler=scheduler, progress=progress, worker_timeout=worker_timeout)
+        for task, sol in zip(group, sols):
+            if sol.get("lost"):  # its worker was lost: a failed run, retried next time
+                yield task, _record(task, {}, math.nan, error=sol["status"]), None
+                continue
+            sol, arrays = bounds.check_bound(plant, task.scenario.profile, sol, peers(task))
+            full = arrays if arrays is not None else (bounds.load_trajectory(sol) if sol.get("trajectory") else None)
+            yield (task, *_bound_record(cfg, task, sol, full))
+
+
+def _bound_record(cfg: Config, task: Task, sol: dict[str, Any], full: dict[str, np.ndarray] | None
+                  ) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+    """The suite's record of a bound: the replay's metrics and the solver's figures under ``bound``
+    (``on_plant``: solved on the scenario's mismatched plant)."""
+    # the solver's own figures (status, NLP cost, smoothing gap, ...) next to the replay's metrics
+    extra = {k: v for k, v in sol.items() if isinstance(v, (bool, int, float, str)) and k != "trajectory"}
+    check = sol.get("check", {})
+    extra.update(beaten_by=",".join(check.get("beaten_by", [])), resolved=check.get("kept") is not None,
+                 retried=bool(sol.get("retries")), on_plant=bool(task.scenario.plant))
+    if check.get("kept") is not None:
+        extra.update(resolved_from=check["resolved_from"], kept=check["kept"],
+                     first_status=check["first"]["status"], first_cost=check["first"]["replay_cost"],
+                     resolved_status=check["resolved"]["status"], resolved_cost=check["resolved"]["replay_cost"])
+    traj, metrics = None, {}
+    if full is not None:
+        sc = task.scenario
+        traj = {k: full[k] for k in ("eta", "u", "d", "signals")}
+        _, base = _base_trajectory(cfg, sc)
+        metrics = scenario_metrics(traj, sc.plant_cfg(cfg) or cfg, sc.fault, base, sc.settled_after)
+    record = _record(task, metrics, float(sol.get("solve_time", math.nan)), bound=extra)
+    return record, traj if task.scenario.name in TRAJ_SCENARIOS else None
+
+
+def _trajectory_loader(cfg: Config, task: Task, options: dict[str, Any] | None) -> Callable[[], dict[str, np.ndarray]]:
+    """A function that runs ``task``'s controller again and returns its whole trajectory (re-solving a bound)."""
+    def load() -> dict[str, np.ndarray]:
+        sc = task.scenario
+        eta0, base = _base_trajectory(cfg, sc)
+        if task.controller == registry.reference().name:
+            return base
+        return registry.runner(task.controller)(cfg, sc.profile, eta0, plant_cfg=sc.plant_cfg(cfg), **(options or {}))
+
+    return load
 
 
 def _runner_path(task: Task) -> str | None:
@@ -295,7 +331,15 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
         for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}, bar.write,
                                               worker_timeout):
             keep(by_stem[f"{record['controller']}__{record['scenario']}"], record, traj)
+        def peers(bound_task: Task) -> dict[str, tuple[float, Callable[[], Any]]]:
+            found = {}
+            for t in tasks:
+                if t.scenario.name == bound_task.scenario.name and t.controller != ocp and folder.done(t):
+                    found[t.controller] = (folder.read(t)["metrics"].get("cost", math.nan),
+                                           _trajectory_loader(cfg, t, (options or {}).get(t.controller)))
+            return found
+
         for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == ocp], workers,
-                                               scheduler, progress, worker_timeout):
+                                               scheduler, progress, worker_timeout, peers):
             keep(task, record, traj)
     return [failed[t.stem] if t.stem in failed else folder.read(t) for t in tasks]

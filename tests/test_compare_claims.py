@@ -34,6 +34,7 @@ def holding() -> Evidence:
         realtime={"p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
                   "rpb_v_dc_min": 4851.0, "path": "generated C"},
         gap={"scenario": "test", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
+        bounds={"n": 118, "resolved": ["test_first"], "beaten": [], "failed": []},
     )
 
 
@@ -60,6 +61,7 @@ FLIPS = [
     ("computationally impractical", "realtime", "p95", 0.9 * P.h),
     ("closes less of the gap", "gap", "v_dc_min", {"pi-tuned": 0.7, "rpb": 0.6}),
     ("closes less of the gap", "gap", "cost", {"pi-tuned": 0.95, "rpb": 0.9}),
+    ("at or below every controller", "bounds", "beaten", [("heldout_003", "rpb", 1e-6, 2e-6)]),
 ]
 
 

@@ -145,3 +145,50 @@ def test_ocp_bound_in_the_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         assert float(ocp["cost"]) == pytest.approx(float(ocp["bound_replay_cost"]))
         assert float(ocp["cost"]) <= float(base["cost"])
     assert "## Cost over the OCP bound" in (out / "report.md").read_text()
+
+
+def run_planted(cfg, profile, eta0, *, plant_cfg=None, **_):
+    """A 'controller' whose u is the OCP optimum of the default solver settings (it beats a poor bound)."""
+    from ocp.bounds import load_trajectory, solve_bound
+    from ocp.closed_loop import simulate
+    from ocp.scenarios import disturbance
+
+    rec, arrays = solve_bound(cfg.replace(ocp=type(cfg.ocp)()), profile)
+    return simulate(cfg, eta0, disturbance(profile, cfg.drive), arrays["u"])
+
+
+def test_suite_resolves_a_beaten_bound_and_bounds_mismatch_on_its_plant(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    from compare import controllers as registry
+    from compare.report import write_report
+    from ocp.scenarios import test_profile
+
+    monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setitem(registry.REGISTRY, "planted",
+                        registry.Controller("planted", f"{__name__}:run_planted", "planted optimum"))
+    cfg = load_config_text(tmp_path, "[scenarios]\nfault_start = 40\nfault_length = 120\nfault_jitter = 10\n"
+                                     "horizon = 240\n[ocp]\nmax_iter = 3\n")  # a poor bound: 3 iterations
+    held, mism = select(cfg, ["heldout:0"])[0], select(cfg, ["mismatch:0"])[0]
+    tasks = [Task(c, held) for c in ("base", "planted", "ocp")] + [Task(c, mism) for c in ("base", "ocp")]
+    recs = {(r["controller"], r["scenario"]): r for r in run_suite(cfg, tasks, RunFolder(tmp_path, "k"),
+                                                                   workers=1, progress=False)}
+    bound, planted = recs[("ocp", held.name)], recs[("planted", held.name)]
+    b = bound["bound"]
+    assert b["beaten_by"] == "planted" and b["resolved"] and b["resolved_from"] == "planted"
+    assert b["first_cost"] > planted["metrics"]["cost"]  # the first solve was beaten ...
+    assert b["resolved_cost"] < b["first_cost"]  # ... and the re-solve is what is reported
+    assert bound["metrics"]["cost"] == pytest.approx(b["resolved_cost"])
+    assert b["first_status"] and b["resolved_status"]
+    # model mismatch: solved on the mismatched plant, at or below the base controller there
+    m = recs[("ocp", mism.name)]
+    assert m["bound"]["on_plant"] and m["metrics"]["cost"] <= recs[("base", mism.name)]["metrics"]["cost"]
+    out = tmp_path / "rep"
+    write_report(list(recs.values()), {}, cfg, test_profile(cfg), out, {})
+    text = (out / "report.md").read_text()
+    assert "Re-solved bounds" in text and "on the mismatched plant" in text
+
+
+def load_config_text(tmp_path: Path, text: str):
+    path = tmp_path / "cfg.toml"
+    path.write_text(text)
+    return load_config(path)
