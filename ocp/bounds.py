@@ -69,45 +69,25 @@ def bound_key(cfg: Config, profile: Profile) -> str:
 def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:
     """Step ranges ``[lo, hi)`` whose ``u`` is solved by one NLP each (``plant`` formulation).
 
-    A fault ``[start, end)`` gets ``[start - ocp.lead, end + ocp.recovery)``, clipped to the
-    horizon; windows closer than ``ocp.recovery`` to each other, to step 0 or to the horizon's end
-    are merged or extended to them. Before the first window ``u = 0`` (the operating point).
-    From there on every step has a window: the stretches between and after the fault windows are
-    cut into near-equal windows of at most ``ocp.recovery`` steps. There is no hand-back to the
-    base controller: the plant-only optimum leaves the cascade's integrators wound up after a deep
-    fault, so that ``u = 0`` from there diverges (v_dc below 0 V within 5000 steps on the test
-    profile), and ``u`` (unrestricted: the OCP is over every ``u``) stays nonzero to the horizon.
-    Each window is solved from the exact replay's state at its start (:func:`_solve_windows`),
-    which keeps the replay on the NLP's trajectory: an open-loop replay of one plant-only window
-    drifts from it a few hundred steps after a fault (7 V 760 steps after the test profile's first
-    fault, 36 kV after 1760). The ``closed_loop`` formulation, and a profile without faults, solve
-    the whole horizon as one window.
+    ``u = 0`` (the operating point) up to ``ocp.lead`` steps before the first fault; from there to
+    the horizon the steps are cut into near-equal windows of at most ``ocp.window`` steps, each
+    solved from the exact replay's state at its start (:func:`_solve_windows`). There is no
+    hand-back to the base controller: after a deep fault the plant-only optimum leaves the cascade's
+    integrators wound up, so that ``u = 0`` from there diverges (v_dc below 0 V within 5000 steps
+    on the test profile), and ``u`` (unrestricted: the OCP is over every ``u``) stays nonzero to the
+    horizon. Short windows keep the replay on the NLP's trajectory: along a wound-up cascade the
+    open-loop replay of a plant-only ``u`` leaves it exponentially (one e-fold per 110 steps after
+    the test profile's first fault: 7 V 760 steps after it, 36 kV after 1760; per 60 steps during a
+    two-phase fault of depth 0.9, which left the physical envelope in one 2000-step window). The
+    ``closed_loop`` formulation, and a profile without faults, solve the whole horizon as one window.
     """
     o, steps = cfg.ocp, profile.steps
     if o.formulation != "plant" or not profile.faults:
         return [(0, steps)]
-    groups: list[list[int]] = []  # [lo, hi, end of the group's last fault]
-    for f in sorted(profile.faults, key=lambda f: f.start):
-        lo, hi = max(f.start - o.lead, 0), min(f.end + o.recovery, steps)
-        lo = 0 if lo < o.recovery else lo
-        if groups and lo - groups[-1][1] < o.recovery:
-            groups[-1][1], groups[-1][2] = max(groups[-1][1], hi), max(groups[-1][2], f.end)
-        else:
-            groups.append([lo, hi, f.end])
-    if steps - groups[-1][1] < o.recovery:
-        groups[-1][1] = steps
-    lo, hi, end = groups[-1]
-    if len(groups) == 1 and hi == steps and steps - end <= o.free_tail:
-        return [(lo, steps)]  # one fault (group) with a short tail: one window, no chaining
-    windows: list[tuple[int, int]] = []
-    for k, (lo, _, end) in enumerate(groups):
-        stop = groups[k + 1][0] if k + 1 < len(groups) else steps
-        cut = min(end + o.window, stop)
-        windows.append((lo, cut))
-        n = -(-(stop - cut) // o.window)  # ceil: pieces of at most ocp.window steps
-        edges = [cut + round(i * (stop - cut) / n) for i in range(n + 1)] if n else []
-        windows += list(zip(edges[:-1], edges[1:]))
-    return windows
+    lo = max(min(f.start for f in profile.faults) - o.lead, 0)
+    n = -(-(steps - lo) // o.window)  # ceil: windows of at most ocp.window steps
+    edges = [lo + round(i * (steps - lo) / n) for i in range(n + 1)]
+    return list(zip(edges[:-1], edges[1:]))
 
 
 #: a failed window is solved again with this many times ``ocp.max_iter`` iterations

@@ -341,12 +341,8 @@ class OcpParams(_Section):
     u_weight: float = _f(1e-6, "nonneg", "'plant' only: default weight of |u|^2 (per unit, summed over steps) of an "
                          "NLP with the cascade states (ocp.nlp.build_nlp; the bounds solve without them)")
     lead: int = _f(400, "nonnegint", "'plant' only: steps before a fault where its window starts (see ocp.bounds)")
-    recovery: int = _f(800, "posint", "'plant' only: faults closer than this (steps) share a window, and a window "
-                       "ends at the horizon when it is closer than this (see ocp.bounds.fault_windows)")
-    free_tail: int = _f(800, "nonnegint", "'plant' only: a single fault (group) with at most this many steps after it "
-                        "is solved as one window to the horizon (see ocp.bounds.fault_windows)")
-    window: int = _f(400, "posint", "'plant' only: steps of each window after a fault, each solved from the exact "
-                     "replay's state at its start (see ocp.bounds.fault_windows)")
+    window: int = _f(400, "posint", "'plant' only: steps of each window from ocp.lead steps before the first fault "
+                     "to the horizon, each solved from the exact replay's state at its start (ocp.bounds.fault_windows)")
 
     def _check(self) -> None:
         if self.formulation not in ("plant", "closed_loop"):

@@ -176,20 +176,17 @@ def test_replay_tracks_nlp_long_after_the_fault(cfg, tmp_path):
     assert rec["replay_cost"] < 1e-6 * rec["base_cost"]
 
 
-def test_fault_windows_cover_the_horizon_after_the_first_fault(cfg):
+def test_fault_windows_cover_the_horizon_from_before_the_first_fault(cfg):
     o = cfg.ocp
-    # a training-set fault: at most free_tail steps after it: one window to the horizon
-    assert bounds.fault_windows(cfg, phase_drop(2000, 300, 1560, 1.0)) == [(0, 2000)]
-    # a long tail: the fault's window, then windows of at most ocp.window steps to the horizon
-    w = bounds.fault_windows(cfg, phase_drop(1500, 100, 400, 1.0))
-    assert w[0] == (0, 400 + o.window) and w[-1][1] == 1500
-    # two faults far apart: u = 0 before the first window, then every step is in exactly one window
     prof = Profile(6000, (Fault(1300, 1900, 1.0), Fault(4000, 5600, 0.6)))
     w = bounds.fault_windows(cfg, prof)
+    # u = 0 up to ocp.lead steps before the first fault, then every step is in exactly one window
     assert w[0][0] == 1300 - o.lead and w[-1][1] == 6000
     assert all(a[1] == b[0] for a, b in zip(w, w[1:]))
-    assert (4000 - o.lead, 6000) in w  # the last fault's window runs to the horizon (merged tail)
-    assert max(hi - lo for lo, hi in w[1:-1]) <= o.window
+    assert max(hi - lo for lo, hi in w) <= o.window
+    # a fault closer to step 0 than ocp.lead: from step 0
+    assert bounds.fault_windows(cfg, phase_drop(2000, 300, 1560, 1.0))[0][0] == 0
+    assert bounds.fault_windows(cfg, balanced(2000)) == [(0, 2000)]
 
 
 @pytest.mark.slow
