@@ -109,28 +109,30 @@ def _iterate(nlp: PlantNlp | ClosedLoopNlp, sol: OcpSolution) -> tuple[np.ndarra
     return sol.u, sol.eta[1:]
 
 
-def _solve_window(cfg: Config, start: np.ndarray, d: np.ndarray,
-                  guess: tuple[np.ndarray, np.ndarray] | None) -> tuple[OcpSolution, float, list[dict[str, Any]]]:
-    """One window's NLP, retried when Ipopt fails; ``(solution, build time, retries)``.
+def _solve_window(cfg: Config, start: np.ndarray, d: np.ndarray, guess: tuple[np.ndarray, np.ndarray],
+                  fallback: tuple[np.ndarray, np.ndarray], base: dict[str, np.ndarray] | None
+                  ) -> tuple[OcpSolution, float, list[dict[str, Any]]]:
+    """One window's NLP from ``guess``, retried when Ipopt fails; ``(solution, build time, retries)``.
 
     The retries, in order until one succeeds: from the failed solve's last iterate with
-    :data:`RETRY_ITER_FACTOR` times the iterations, then (when the first solve started from
-    ``guess``) from the base rollout with as many. The successful retry is kept, else the
-    attempt of lowest NLP cost. Each retry is listed with its initial point, iterations and status.
+    :data:`RETRY_ITER_FACTOR` times the iterations, then from ``fallback`` (the base rollout's
+    slice) with as many. The successful retry is kept, else the attempt of lowest NLP cost. Each
+    retry is listed with its initial point, iterations and status. ``base`` (``plant``): the shaft
+    trajectory of these steps (:meth:`~ocp.nlp.PlantNlp.solve`).
     """
     steps = d.shape[0]
+    kw = {"base": base} if cfg.ocp.formulation == "plant" else {}
     nlp = build_nlp(cfg, steps, cascade=False)
     build_time = nlp.build_time
-    sol = nlp.solve(start, d, guess=guess)
+    sol = nlp.solve(start, d, guess=guess, **kw)
     retries: list[dict[str, Any]] = []
     if sol.success:
         return sol, build_time, retries
     more = build_nlp(cfg, steps, cascade=False, max_iter=RETRY_ITER_FACTOR * cfg.ocp.max_iter)
     build_time += more.build_time
-    rungs = [("the last iterate", _iterate(nlp, sol))] + ([("the base rollout", None)] if guess is not None else [])
     best = sol
-    for origin, point in rungs:
-        attempt = more.solve(start, d, guess=point)
+    for origin, point in (("the last iterate", _iterate(nlp, sol)), ("the base rollout", fallback)):
+        attempt = more.solve(start, d, guess=point, **kw)
         retries.append({"from": origin, "max_iter": RETRY_ITER_FACTOR * cfg.ocp.max_iter, "status": attempt.status,
                         "iterations": attempt.iterations, "solve_time": attempt.solve_time,
                         "previous_status": sol.status})
@@ -147,9 +149,10 @@ def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[t
 
     Each ``plant`` NLP runs ``ocp.lead`` steps past its window (clipped to the horizon), so that the
     state it hands to the next window is not shaped by the end of its horizon; only the window's
-    own steps of ``u`` are kept. ``guess`` (a trajectory dict ``eta`` (T+1, 10), ``u`` (T, 2),
-    ``signals`` (T, n), e.g. a controller's run): the initial point of every NLP, sliced; default
-    each window's base rollout. A failed window is retried (:func:`_solve_window`).
+    own steps of ``u`` are kept. Initial point of each NLP: ``guess`` (a trajectory dict ``eta``
+    (T+1, 10), ``u`` (T, 2), ``signals`` (T, n), e.g. a controller's run), sliced; by default the
+    previous window's solution where it reaches (its look-ahead), the base rollout from ``eta0``
+    beyond. A failed window is retried (:func:`_solve_window`).
 
     Returns the stitched ``u`` (T, 2), ``eta_nlp`` (T+1, 10: the NLP trajectories inside the
     windows, the exact ``u = 0`` simulation before the first), the first unsuccessful Ipopt status
@@ -157,16 +160,26 @@ def _solve_windows(cfg: Config, eta0: np.ndarray, d: np.ndarray, windows: list[t
     retries.
     """
     steps = d.shape[0]
-    u, eta_nlp = np.zeros((steps, 2)), simulate(cfg, eta0, d, with_signals=False)["eta"]
+    base = simulate(cfg, eta0, d)  # u-independent shaft states; initial points
+    u, eta_nlp = np.zeros((steps, 2)), base["eta"].copy()
     status, success, iterations, solve_time, build_time, objective = "", True, 0, 0.0, 0.0, 0.0
     per_window = []
+    prev: tuple[int, np.ndarray, np.ndarray] | None = None  # (first step, m, eta) of the last solution
     for lo, hi in windows:
         end = min(hi + cfg.ocp.lead, steps) if cfg.ocp.formulation == "plant" else hi
         start = simulate(cfg, eta0, d[:lo], u[:lo], with_signals=False)["eta"][-1] if lo else eta0
-        point = None
-        if guess is not None:
-            point = _guess(build_nlp(cfg, end - lo, cascade=False), guess, lo, end)
-        sol, built, retries = _solve_window(cfg, start, d[lo:end], point)
+        nlp = build_nlp(cfg, end - lo, cascade=False)
+        fallback = _guess(nlp, base, lo, end)
+        point = _guess(nlp, guess, lo, end) if guess is not None else fallback
+        if guess is None and prev is not None and isinstance(nlp, PlantNlp):
+            k0, m_prev, e_prev = prev
+            n = min(len(m_prev) - (lo - k0), end - lo)  # steps of [lo, end) the previous solution covers
+            point = (np.vstack([m_prev[lo - k0:lo - k0 + n], fallback[0][n:]]),
+                     np.vstack([e_prev[lo - k0:lo - k0 + n], fallback[1][n:]]))
+        sl = {"eta": base["eta"][lo:end + 1], "signals": base["signals"][lo:end]}
+        sol, built, retries = _solve_window(cfg, start, d[lo:end], point, fallback, sl)
+        if isinstance(nlp, PlantNlp):
+            prev = (lo, nlp.unpack(sol.x)[0], sol.eta[1:])
         u[lo:hi] = sol.u[:hi - lo]
         eta_nlp[lo:hi + 1] = sol.eta[:hi - lo + 1]
         if success:

@@ -306,15 +306,18 @@ class PlantNlp:
     def _ctrl_scale(self) -> np.ndarray:
         return state_scale(self.cfg)[_CTRL]
 
-    def solve(self, eta0: np.ndarray, d: np.ndarray,
-              guess: tuple[np.ndarray, np.ndarray] | None = None) -> OcpSolution:
+    def solve(self, eta0: np.ndarray, d: np.ndarray, guess: tuple[np.ndarray, np.ndarray] | None = None,
+              base: dict[str, np.ndarray] | None = None) -> OcpSolution:
         """Bound from ``eta0`` (10,) under ``d`` (T, 3); failures are in ``status``.
 
         ``guess``: the initial point as ``(m (T, 2), eta (T, 10) at steps 1..T)``, e.g. a
-        controller's trajectory (``m`` its signals ``m_a, m_b``); default the base rollout.
+        controller's trajectory (``m`` its signals ``m_a, m_b``); default ``base``. ``base``: a
+        closed-loop trajectory over these steps (``eta`` (T+1, 10), ``signals`` (T, n)) whose shaft
+        states ``w``, ``xi_w`` and torque ``tau_m`` are used (``u`` does not change them); default
+        the base rollout from ``eta0``, which diverges from a wound-up cascade after a deep fault.
         """
         eta0, d = _check_inputs(eta0, d, self.steps)
-        base = simulate(self.cfg, eta0, d)
+        base = simulate(self.cfg, eta0, d) if base is None else base
         be = base["eta"]
         m0, e0 = guess if guess is not None else (base["signals"][:, _K_M:_K_M + 2], be[1:])
         sol, stats, elapsed = self.ipopt.call(self.pack(m0, e0), self.parameters(

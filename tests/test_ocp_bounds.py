@@ -63,9 +63,11 @@ def test_forced_failure_is_recorded_with_its_retry(formulation, tmp_path):
     rec, = bound_profiles(cfg, [FAULT], workers=1, cache=tmp_path, progress=False)
     assert not rec["success"]
     assert rec["status"] == "Maximum_Iterations_Exceeded"
-    retry, = rec["retries"]  # from the last iterate, with 4 iterations: still too few
-    assert retry["from"] == "the last iterate" and retry["max_iter"] == 4 * cfg.ocp.max_iter
-    assert retry["status"] == "Maximum_Iterations_Exceeded" and retry["window"] == [0, STEPS]
+    # from the last iterate, then from the base rollout, with 4 iterations each: still too few
+    assert [r["from"] for r in rec["retries"]] == ["the last iterate", "the base rollout"]
+    for retry in rec["retries"]:
+        assert retry["max_iter"] == 4 * cfg.ocp.max_iter and retry["window"] == [0, STEPS]
+        assert retry["status"] == "Maximum_Iterations_Exceeded"
     assert json.loads((tmp_path / f"{FAULT.name}-{rec['key']}.json").read_text())["status"] == rec["status"]
 
 
