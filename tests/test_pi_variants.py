@@ -67,7 +67,7 @@ def test_gap_closed_and_its_claim():
     assert g["scenario"] == "test"
     assert g["cost"] == pytest.approx({"pi-tuned": 0.5, "rpb": 0.8})
     assert g["v_dc_min"] == pytest.approx({"pi-tuned": 0.2, "rpb": 0.5})
-    claim = CLAIMS[-1]
+    claim, = [c for c in CLAIMS if "closes less of the gap" in c.claim]
     ev = Evidence(Config(), FAULT, recs, gap=g)
     assert claim.holds(ev) and "pi-tuned 50.0 %" in claim.measured(ev)
     better = _records({"base": (1.0, 4700.0), "ocp": (0.0, 5000.0), "rpb": (0.2, 4850.0),
