@@ -490,8 +490,8 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     The trajectory dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,) s (the path
     used), ``solver_success`` (T,) bool (False: QP failed, ``u = 0`` applied), ``c_path`` (bool, 0-d)
     and, on the C path, ``step_time_c`` (the same as ``step_time``) and ``step_time_py`` (K,) s of the
-    Python path on the first ``rti.python_steps`` steps (same inputs, checked to give the same ``u``
-    to 1e-9).
+    Python path on the first ``rti.python_steps`` steps (the same inputs, replayed after the loop;
+    checked to give the same ``u`` to 1e-9).
     """
     from .closed_loop import closed_loop_function
 
@@ -523,7 +523,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     step_time = np.zeros(steps)
     mem = np.asarray(ctl.init(eta[0], ctl.d_in(d_ctl, 0))).ravel()
     n_py = min(cfg.rti.python_steps, steps) if use_c else 0
-    step_time_py = np.zeros(n_py)
+    mems_py = np.zeros((n_py, mem.size))  # the C step's memory of the first steps, replayed on the Python path
     if use_c:
         cf = codegen.CFunction(ctl.step, ctl.so)
         cf.inputs[2][:] = mem
@@ -531,9 +531,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
         d_in = ctl.d_in(d_ctl, t)
         if use_c:
             if t < n_py:
-                t0 = time.perf_counter()
-                u_py, _, _ = ctl.step(eta[t], d_in, cf.inputs[2])
-                step_time_py[t] = time.perf_counter() - t0
+                mems_py[t] = cf.inputs[2]
             t0 = time.perf_counter()
             cf.inputs[0][:] = eta[t]
             cf.inputs[1][:] = d_in
@@ -542,9 +540,6 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
             ok[t] = cf.outputs[2][0] > 0.5
             cf.swap(2, 1)
             step_time[t] = time.perf_counter() - t0
-            if t < n_py and not np.allclose(np.asarray(u_py).ravel(), u[t], rtol=0.0, atol=1e-9):
-                raise RuntimeError(f"mpc-rti: the C and Python paths differ at step {t}: "
-                                   f"{u[t]} vs {np.asarray(u_py).ravel()}")
         else:
             t0 = time.perf_counter()
             try:
@@ -559,7 +554,26 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     out = {"eta": eta, "u": u, "d": d_true, "signals": signals, "step_time": step_time, "solver_success": ok,
            "c_path": np.array(use_c)}
     if use_c:
-        out.update(step_time_c=step_time, step_time_py=step_time_py)
+        out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ctl, mems_py, u))
+    return out
+
+
+def _python_replay(ctl: RtiController, eta: np.ndarray, d_ctl: np.ndarray, mems: np.ndarray,
+                   u: np.ndarray) -> np.ndarray:
+    """Seconds per step of the Python path on the inputs of the C path's first ``len(mems)`` steps.
+
+    Replayed after the closed loop, not interleaved with it, so that neither path runs on caches the
+    other has just filled with its own data. Raises if a step's ``u`` differs from the C path's by
+    more than 1e-9.
+    """
+    out = np.zeros(len(mems))
+    for t, mem in enumerate(mems):
+        t0 = time.perf_counter()
+        u_py, _, _ = ctl.step(eta[t], ctl.d_in(d_ctl, t), mem)
+        out[t] = time.perf_counter() - t0
+        if not np.allclose(np.asarray(u_py).ravel(), u[t], rtol=0.0, atol=1e-9):
+            raise RuntimeError(f"mpc-rti: the C and Python paths differ at step {t}: {u[t]} vs "
+                               f"{np.asarray(u_py).ravel()}")
     return out
 
 
