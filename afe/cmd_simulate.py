@@ -11,15 +11,16 @@ from compare import controllers as registry
 from ocp.figures import plot_trajectories
 from ocp.metrics import STEP_TIME_KEYS, step_time_summary, trajectory_metrics
 from ocp.scenarios import parse_profile
-from ocp.steady_state import operating_point
+from ocp.steady_state import initial_state
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="simulate a controller on a profile",
-                       description="Simulate a controller on a grid profile from the full-load steady state.")
+                       description="Simulate a controller on a grid profile from the steady state of its load.")
     p.add_argument("--controller", default="base", choices=registry.closed_loop())
     p.add_argument("--profile", default="test",
-                   help="test | balanced | train:N | heldout:N | phase_c|two_phase|symmetric:START:END:DEPTH "
+                   help="test | balanced | train|heldout|robust|robust_heldout:N | "
+                        "phase_a|phase_b|phase_c|two_phase|symmetric:START:END:DEPTH[:LOAD] "
                         "| load:START:END:FRACTION (default: test)")
     p.add_argument("--steps", type=int, help="horizon for profiles given by events (default scenarios.horizon)")
     p.add_argument("--checkpoint", metavar="FILE", help="rPB checkpoint (default: the shipped one)")
@@ -35,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     paths = [out / f"{stem}.npz", out / f"{stem}.png"]
     refuse_overwrite(paths, args.force)
     options = {"checkpoint": args.checkpoint} if args.checkpoint else {}
-    traj = registry.runner(args.controller)(cfg, profile, operating_point(cfg), **options)
+    traj = registry.runner(args.controller)(cfg, profile, initial_state(cfg, profile), **options)
     metrics = trajectory_metrics(traj, cfg)
     for key in STEP_TIME_KEYS:
         if key in traj and np.size(traj[key]):

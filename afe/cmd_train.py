@@ -19,6 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "keeps its schedule and runs past it at lr_min")
     p.add_argument("--init", metavar="CHECKPOINT",
                    help="start from this checkpoint's weights (fine-tuning) instead of the seeded initialisation")
+    p.add_argument("--nproc", type=int, default=1, metavar="N",
+                   help="processes that share each mini-batch (torch.distributed, gloo), each with train.threads "
+                        "threads (default 1); under torchrun leave it at 1 (README: training on several machines)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="results/train")
     p.set_defaults(func=run)
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
                                   f"to write elsewhere")
     if epochs is not None and not args.resume:
         cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=epochs))
-    res = train(cfg, out, resume=args.resume, epochs=epochs, init=args.init, progress=not args.no_progress)
+    res = train(cfg, out, resume=args.resume, epochs=epochs, init=args.init, progress=not args.no_progress,
+                nproc=args.nproc)
     summary = {"best": str(res.best_path), "last": str(res.last_path), "epochs": res.epochs,
                "best_epoch": res.best_epoch, "best_val": res.best_val, "train_seconds": res.seconds}
     if args.json:

@@ -20,6 +20,20 @@ torch's default on these 2-core machines, which the thread choice
 (``train.threads = 1``) is measured against. Compile time is reported apart
 (paid once per training run). Run:
 ``.venv/bin/python benchmarks/train_step.py [--unroll K] [--json]``.
+
+``--nproc N`` measures data-parallel training instead (``afe train --nproc N``,
+:mod:`rpb.distributed`): the time of one Adam step's forward, backward and
+gradient all-reduce on the mini-batch of ``--batch`` samples
+
+- ``one``: one process, the whole mini-batch;
+- ``alone``: one process, its 1/N share of the mini-batch, with no other
+  process running (what each process would take on a machine of its own);
+- ``together``: N processes at once, each its share, gradients summed (gloo);
+
+medians over ``--repeats`` steps after a compiled warm-up in every process.
+The speed-up is ``one / together``; ``together / alone`` above 1 is what the
+processes cost each other (shared caches and memory bandwidth, or other jobs
+on the machine: run it on an otherwise idle machine).
 """
 
 from __future__ import annotations
@@ -39,6 +53,7 @@ from ocp.params import Config
 from ocp.pi_cascade import norm2
 from ocp.scenarios import fault_set
 from ocp.steady_state import operating_point
+from rpb.distributed import SINGLE, Group, spawn
 from rpb.imc import (MLP_INPUTS, REN_MEASURED, Batch, RpbModel, input_scale, make_batch, make_step, rollout,
                      state_base)
 from rpb.train import TRAIN_DTYPE
@@ -89,6 +104,64 @@ def _timed(fn, repeats: int) -> list[float]:
     return out
 
 
+def _adam_step_times(group: Group, cfg: Config, batch_size: int, horizon: int, parts: int, repeats: int,
+                     unroll: int, out: str | None = None) -> list[float]:
+    """Seconds of forward + backward + gradient all-reduce of this process's share (1/parts) of a mini-batch."""
+    torch.set_num_threads(1)
+    model = RpbModel(cfg, seed=0).to(TRAIN_DTYPE)
+    full = make_batch(cfg, fault_set(cfg, "train")[:batch_size], operating_point(cfg)).to(TRAIN_DTYPE)
+    share = torch.tensor_split(torch.arange(batch_size), parts)[group.rank]
+    mine = Batch(full.d[:horizon], full.d_nom[:horizon], full.sigma[:horizon], full.eta0).select(share)
+    step = make_step(cfg, compile=True, dtype=TRAIN_DTYPE, unroll=unroll)
+    params = list(model.parameters())
+
+    def one_step() -> None:
+        res = rollout(model, mine, step, unroll, n_total=batch_size)
+        model.zero_grad(set_to_none=True)
+        res.loss.backward()
+        group.all_sum([p.grad for p in params])
+
+    warm = Batch(mine.d[:3 * unroll], mine.d_nom[:3 * unroll], mine.sigma[:3 * unroll], mine.eta0)
+    rollout(model, warm, step, unroll).loss.backward()  # compiles (paid once per run)
+    times = []
+    for _ in range(repeats):
+        group.barrier()
+        t0 = time.perf_counter()
+        one_step()
+        times.append(time.perf_counter() - t0)
+    if out is not None and group.main:
+        with open(out, "w") as fh:
+            json.dump(times, fh)
+    return times
+
+
+def _nproc_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
+    import tempfile
+
+    n = args.nproc
+    one = _adam_step_times(SINGLE, cfg, args.batch, args.horizon, 1, args.repeats, unroll)
+    alone = _adam_step_times(SINGLE, cfg, args.batch, args.horizon, n, args.repeats, unroll)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = f"{tmp}/together.json"
+        spawn(_adam_step_times, n, cfg, args.batch, args.horizon, n, args.repeats, unroll, path)
+        with open(path) as fh:
+            together = json.load(fh)
+    med = {k: statistics.median(v) for k, v in (("one", one), ("alone", alone), ("together", together))}
+    summary = {"nproc": n, "batch": args.batch, "horizon": args.horizon, "unroll": unroll,
+               "seconds_per_adam_step": med, "rounds": {"one": one, "alone": alone, "together": together},
+               "speedup": med["one"] / med["together"], "together_over_alone": med["together"] / med["alone"]}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return
+    print(f"one Adam step (forward + backward + all-reduce), mini-batch {args.batch}, horizon {args.horizon}, "
+          f"{TRAIN_DTYPE}, one thread per process, median of {args.repeats}:")
+    print(f"  one process, whole mini-batch      : {med['one']:8.3f} s")
+    print(f"  one process alone, 1/{n} of it       : {med['alone']:8.3f} s")
+    print(f"  {n} processes together, 1/{n} each    : {med['together']:8.3f} s")
+    print(f"  speed-up {n} processes over 1: {summary['speedup']:.2f}x; together / alone "
+          f"{summary['together_over_alone']:.2f} (1.0: the processes do not slow each other down)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=300)
@@ -96,10 +169,15 @@ def main() -> None:
     ap.add_argument("--naive-horizon", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--unroll", type=int, help="closed-loop steps per compiled call (default train.unroll)")
+    ap.add_argument("--nproc", type=int, default=1,
+                    help="> 1: time data-parallel Adam steps of N processes against one (see above)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cfg = Config()
     unroll = args.unroll or cfg.train.unroll
+    if args.nproc > 1:
+        _nproc_main(args, cfg, unroll)
+        return
     model = RpbModel(cfg, seed=0).to(TRAIN_DTYPE)
     eta0 = operating_point(cfg)
     profiles = fault_set(cfg, "train")[:args.batch]

@@ -23,6 +23,7 @@ from ocp.scenarios import Profile
 
 from . import controllers as registry
 from .gaps import bound_check
+from . import never_worse
 from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
 
 __all__ = ["PAPER_CONTROLLER", "CLASSICAL", "Claim", "ClaimDef", "Evidence", "gap_closed", "gather", "CLAIMS",
@@ -66,6 +67,8 @@ class Evidence:
         :data:`REALTIME_SCENARIO`, from the records
     gap : :func:`gap_closed` on the test profile (or, where the bound lacks it, on ``test_first``)
     bounds : :func:`compare.gaps.bound_check` of the records, where the run has OCP bounds
+    never_worse : :func:`compare.never_worse.summary` of the run (every rPB controller against the base on
+        every scenario both ran); None when no rPB controller ran
     """
 
     cfg: Config
@@ -83,6 +86,7 @@ class Evidence:
     realtime: dict[str, Any] | None = None
     gap: dict[str, Any] | None = None
     bounds: dict[str, Any] | None = None
+    never_worse: dict[str, dict[str, Any]] | None = None
 
 
 #: the classical baselines whose share of the gap to the bound is set against rPB's
@@ -138,7 +142,7 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
     """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
     check = bound_check(records)
     ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records),
-                  bounds=check if check["n"] else None)
+                  bounds=check if check["n"] else None, never_worse=never_worse.summary(records) or None)
     base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
     f1, f2 = profile.faults[0], profile.faults[1]
     win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
@@ -292,6 +296,28 @@ CLAIMS: tuple[ClaimDef, ...] = (
                         f"{len({b[0] for b in ev.bounds['beaten']})}"
                         + (f" ({', '.join(sorted({b[0] for b in ev.bounds['beaten']}))})" if ev.bounds["beaten"] else ""),
              lambda ev: not ev.bounds["beaten"]),
+)
+
+
+def _never_worse_text(ev: Evidence) -> str:
+    parts = []
+    for c, s in ev.never_worse.items():
+        if not s["worse_on"]:
+            parts.append(f"{c}: never worse on {s['n']} scenarios")
+            continue
+        worst = [f"{key} {w.value * scale:+.4g}{unit} on {w.scenario}" for key, _, _, scale, _ in never_worse.METRICS
+                 for w in [s["worst"].get(key)] if w is not None and w.worse
+                 for unit in [{"v_dc_min": " V", "i_g_max": " A", "cost": ""}.get(key, " ms")]]
+        parts.append(f"{c}: worse on {len(s['worse_on'])} of {s['n']} scenarios; worst " + ", ".join(worst))
+    return "; ".join(parts)
+
+
+#: what a plug-in sold as safe must show (issue 16), beside the paper's claims
+CLAIMS = CLAIMS + (
+    ClaimDef("the plug-in never makes the drive worse than the base controller alone (every scenario of the run: "
+             "v_dc min, time outside the band, max abs(i_g), time above i_max, cost; "
+             "the 'never worse' table)", ("never_worse",), _never_worse_text,
+             lambda ev: not any(s["worse_on"] for s in ev.never_worse.values())),
 )
 
 

@@ -24,6 +24,7 @@ from ocp.params import Config
 from ocp.scenarios import Profile
 
 from . import claims as claim_table
+from . import never_worse
 from . import controllers as registry
 from . import figures
 from .claims import Claim
@@ -335,6 +336,13 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
                      [[c.claim, c.measured, c.verdict] for c in claims]) if claims else
            "Not measured: the test profile is not in this run.",
            "", "## Per scenario family\n", _family_summary(records), "",
+           "## Never worse than the base controller?\n",
+           "Per family and rPB controller, the worst case over the family of (rPB minus base), signed so that "
+           "a positive value is worse (the base's v_dc min minus rPB's; rPB's value minus the base's for the "
+           "others), and the scenario where it occurs; **bold**: worse by more than rounding "
+           "(0.1 V, 0.1 A, one step, a cost of 1e-9). max abs(i_g) also relative to the base's. v_dc above "
+           "the band counts in the time outside it.\n",
+           never_worse.table(records), "",
            "## Spectrum of i_g during the first fault of the test profile\n",
            "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "
            "2 kHz.\n", _spectrum_table(records, "test"), "",

@@ -2,7 +2,11 @@
 
 The paper's test profile and held-out phase-C faults, and the families it did
 not try: symmetric sags, two-phase faults, load-torque steps during a fault,
-and model mismatch (C or L off in the plant, not in the controllers' model).
+model mismatch (C or L off in the plant, not in the controllers' model), and
+the fault families a drive meets (issue 16): single-phase faults on phase A
+and B, faults starting at other angles of the grid period, faults at partial
+load (starting in that load's steady state) and held-out draws of the robust
+set (every kind, angle and load; :func:`ocp.scenarios.fault_set`).
 A selection is written ``FAMILY`` or ``FAMILY:I-J`` / ``FAMILY:I,J,...``
 (indices within the family, e.g. ``heldout:0-9``).
 """
@@ -25,7 +29,19 @@ TWO_PHASE_DEPTHS = (0.3, 0.6, 0.9)
 LOAD_FRACTIONS = (0.5, 1.0, 1.05)
 #: plant parameters off by +-20 %, the controllers keep the nominal values
 MISMATCH = (("C", 0.8), ("C", 1.2), ("L", 0.8), ("L", 1.2))
-FAMILIES = ("test", "test_first", "heldout", "symmetric", "two_phase", "load", "mismatch")
+#: depths of the phase_a / phase_b families, each at the start shifts of PHASE_SHIFTS
+PHASE_DEPTHS = (0.3, 0.6, 1.0)
+#: fault start shifts (steps after scenarios.fault_start) of the phase_a / phase_b families
+PHASE_SHIFTS = (0, 27, 53)
+#: start shifts of the angle family, per unit of the grid period (Delta = 1 on phase C)
+ANGLE_FRACTIONS = (0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875)
+#: loads of the partial_load family, per unit of tau_max, each with a Delta = 1 and a Delta = 0.5 phase-C fault
+PARTIAL_LOADS = (0.3, 0.5, 0.7, 1.0)
+PARTIAL_DEPTHS = (0.5, 1.0)
+#: draws of the robust held-out set in the robust family
+N_ROBUST = 20
+FAMILIES = ("test", "test_first", "heldout", "symmetric", "two_phase", "load", "mismatch", "phase_a", "phase_b",
+            "angle", "partial_load", "robust")
 
 
 @dataclass(frozen=True)
@@ -61,6 +77,8 @@ class Scenario:
     def describe(self) -> str:
         """One line for the report."""
         parts = [f"{f.kind} Delta={f.depth:.2f} steps [{f.start}, {f.end})" for f in self.profile.faults]
+        if self.profile.load is not None:
+            parts.append(f"load {self.profile.load:.2f} tau_max")
         parts += [f"load {ls.fraction:.2f} tau_max steps [{ls.start}, {ls.end})" for ls in self.profile.loads]
         parts += [f"plant {k} x{fac:g}" for k, fac in self.plant]
         return f"{self.profile.steps} steps; " + "; ".join(parts)
@@ -95,6 +113,18 @@ def family(cfg: Config, name: str) -> list[Scenario]:
     if name == "mismatch":
         prof = phase_drop(s.horizon, start, end, 1.0)
         return [Scenario(f"mismatch_{k}{(f - 1) * 100:+.0f}", name, prof, ((k, f),)) for k, f in MISMATCH]
+    if name in ("phase_a", "phase_b"):
+        return [Scenario(f"{name}_{d:.2f}_s{k}", name, phase_drop(s.horizon, start + k, end + k, d, name))
+                for d in PHASE_DEPTHS for k in PHASE_SHIFTS]
+    if name == "angle":
+        period = cfg.drive.steps_per_period
+        shifts = [int(round(f * period)) for f in ANGLE_FRACTIONS]
+        return [Scenario(f"angle_{k}", name, phase_drop(s.horizon, start + k, end + k, 1.0)) for k in shifts]
+    if name == "partial_load":
+        return [Scenario(f"partial_load_{ld:.2f}_{d:.2f}", name, phase_drop(s.horizon, start, end, d, load=ld))
+                for ld in PARTIAL_LOADS for d in PARTIAL_DEPTHS]
+    if name == "robust":
+        return [Scenario(p.name, name, p) for p in fault_set(cfg, "robust_heldout")[:N_ROBUST]]
     raise ConfigError(f"unknown scenario family {name!r}; valid: {', '.join(FAMILIES)}")
 
 

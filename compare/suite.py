@@ -35,7 +35,7 @@ from ocp.atomic import atomic_write
 from ocp.executor import WORKER_TIMEOUT, Lost, run_tasks
 from ocp.jsonio import dumps
 from ocp.params import Config, config_hash
-from ocp.steady_state import operating_point
+from ocp.steady_state import initial_state
 from ocp.stored import damaged, npz_problem, read_record
 
 from . import controllers as registry
@@ -169,7 +169,7 @@ def _record(task: Task, metrics: dict[str, float], wall_s: float, **extra: Any) 
 
 def _base_trajectory(cfg: Config, sc: Scenario) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     plant = sc.plant_cfg(cfg) or cfg
-    eta0 = operating_point(plant)
+    eta0 = initial_state(plant, sc.profile)
     return eta0, registry.run_base(cfg, sc.profile, eta0, plant_cfg=plant)
 
 
@@ -182,7 +182,7 @@ def run_task(cfg: Config, task: Task, options: dict[str, Any] | None = None, run
     made at run time.
     The trajectory comes back only for the scenarios of :data:`TRAJ_SCENARIOS`.
     The controller knows ``cfg``; the plant is the scenario's (model mismatch).
-    The initial state is the plant's own operating point. Metrics use the
+    The initial state is the plant's own operating point at the profile's load. Metrics use the
     plant's drive parameters and the base controller's run for the residual.
     """
     sc = task.scenario

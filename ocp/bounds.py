@@ -35,7 +35,7 @@ from .metrics import trajectory_metrics
 from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
-from .steady_state import cache_dir, operating_point
+from .steady_state import cache_dir, initial_state
 from .stored import damaged, npz_problem, read_record
 
 __all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
@@ -55,8 +55,11 @@ def default_cache() -> Path:
 
 
 def _profile_dict(profile: Profile) -> dict[str, Any]:
-    return {"name": profile.name, "steps": profile.steps, "faults": [asdict(f) for f in profile.faults],
-            "loads": [asdict(ld) for ld in profile.loads]}
+    out = {"name": profile.name, "steps": profile.steps, "faults": [asdict(f) for f in profile.faults],
+           "loads": [asdict(ld) for ld in profile.loads]}
+    if profile.load is not None:  # only then, so that the keys of nominal-load profiles stay what they were
+        out["load"] = profile.load
+    return out
 
 
 def bound_key(cfg: Config, profile: Profile) -> str:
@@ -217,7 +220,7 @@ def solve_bound(cfg: Config, profile: Profile, guess: dict[str, np.ndarray] | No
     record: dict[str, Any] = {"name": profile.name, "key": bound_key(cfg, profile), "fault": _profile_dict(profile),
                               "start": start}
     try:
-        eta0 = operating_point(cfg)
+        eta0 = initial_state(cfg, profile)
         d = disturbance(profile, cfg.drive)
         windows = fault_windows(cfg, profile)
         sol = _solve_windows(cfg, eta0, d, windows, guess)

@@ -261,8 +261,31 @@ class ScenarioParams(_Section):
     test_fault2_end: int = _f(9660, "nonnegint", "")
     test_fault2_depth: float = _f(0.6, "unit", "")
     sigma_eps: float = _f(1.0, "pos", "rPB window threshold on | |v_g| - V_g |, V")
+    train_set: str = _f("paper", "str", "what afe train trains and validates on: 'paper' (the train / heldout "
+                        "phase-C sets) or 'robust' (robust / robust_heldout: every kind, angle and load; "
+                        "ocp.scenarios.fault_set)")
+    robust_kinds: str = _f("phase_a,phase_b,phase_c,two_phase,symmetric", "str",
+                           "fault kinds of the robust sets, comma-separated, each drawn with equal probability")
+    robust_load_min: float = _f(0.3, "unit", "robust sets: lowest load, per unit of tau_max")
+    robust_load_max: float = _f(1.0, "unit", "robust sets: highest load, per unit of tau_max")
+    robust_multi_depth_max: float = _f(0.8, "unit", "robust sets: deepest two-phase / symmetric fault (a deep "
+                                       "symmetric sag leaves no power for any controller to move)")
+
+    def robust_kind_list(self) -> tuple[str, ...]:
+        """The kinds of ``robust_kinds``."""
+        return tuple(k.strip() for k in self.robust_kinds.split(",") if k.strip())
 
     def _check(self) -> None:
+        if self.train_set not in ("paper", "robust"):
+            raise ConfigError(f"scenarios.train_set = {self.train_set!r} is invalid: must be 'paper' or 'robust'")
+        valid = ("phase_a", "phase_b", "phase_c", "two_phase", "symmetric")  # ocp.scenarios.FAULT_KINDS
+        bad = [k for k in self.robust_kind_list() if k not in valid]
+        if bad or not self.robust_kind_list():
+            raise ConfigError(f"scenarios.robust_kinds = {self.robust_kinds!r} is invalid: must list some of "
+                              f"{', '.join(valid)}")
+        if self.robust_load_min > self.robust_load_max:
+            raise ConfigError(f"scenarios.robust_load_min = {self.robust_load_min} is invalid: must be <= "
+                              f"scenarios.robust_load_max = {self.robust_load_max}")
         if self.fault_start + self.fault_length + self.fault_jitter - 1 > self.horizon:
             raise ConfigError(
                 f"scenarios.horizon = {self.horizon} is invalid: the longest training fault ends at step "
@@ -291,6 +314,13 @@ class RenParams(_Section):
     hold_max: int = _f(80, "posint", "max steps sigma is held after the fault clears")
     gamma: float = _f(0.0, "nonneg", "0: the contracting REN only (rpb.ren.ContractingREN, the paper); > 0: the "
                       "REN also has this l2 gain bound, |y|_2 <= gamma |u|_2 from zero state (rpb.ren.L2GainREN)")
+    inputs: str = _f("alphabeta", "str", "frame of the controller's vector inputs and output: 'alphabeta' (the "
+                     "paper's raw signals) or 'dq' (the nominal grid's rotating frame: rotation-equivariant, "
+                     "u rotated back; rpb.imc)")
+
+    def _check(self) -> None:
+        if self.inputs not in ("alphabeta", "dq"):
+            raise ConfigError(f"rpb.inputs = {self.inputs!r} is invalid: must be 'alphabeta' or 'dq'")
 
 
 @dataclass(frozen=True)
@@ -316,6 +346,9 @@ class TrainParams(_Section):
     ren_tau_min: float = _f(10.0, "pos", "'slow' init: shortest REN time constant, steps")
     ren_tau_max: float = _f(400.0, "pos", "'slow' init: longest REN time constant, steps")
     ren_slow_std: float = _f(2e-3, "pos", "'slow' init: std of the random part of X and Y")
+    worse_weight: float = _f(0.0, "nonneg", "weight of the training term relu(l_t - l_t^base): the stage loss by "
+                             "which rPB is worse than the base controller alone at step t (0: no such term, the "
+                             "paper; rpb.imc.make_step)")
 
     def _check(self) -> None:
         if self.lr_schedule not in ("constant", "cosine"):

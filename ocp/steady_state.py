@@ -8,10 +8,13 @@ periodic steady state of the alpha-beta loop. :func:`dq_fixed_point` solves
 it with Newton (CasADi ``rootfinder``); :func:`operating_point` starts it from
 a settled simulation and caches it per config, :func:`ocp.linearize.equilibrium`
 starts it from :func:`analytic_guess` (no simulation, so unstable gains too).
+``operating_point(cfg, load)`` is the steady state at another load, cached per
+load; :func:`initial_state` the one a profile starts in.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -24,12 +27,12 @@ import numpy as np
 from .atomic import atomic_write
 from .closed_loop import DivergedError, check_envelope, closed_loop_function, simulate
 from .frames import rotate_currents
-from .params import Config, config_hash
-from .scenarios import balanced, disturbance
+from .params import Config, ConfigError, config_hash
+from .scenarios import Profile, balanced, disturbance
 from .stored import damaged, read_record
 
 __all__ = ["dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point", "operating_point",
-           "cache_dir"]
+           "initial_state", "cache_dir"]
 
 
 def cache_dir() -> Path:
@@ -121,6 +124,19 @@ def _operating_point(cfg: Config) -> tuple[float, ...]:
     return tuple(eta.tolist())
 
 
-def operating_point(cfg: Config) -> np.ndarray:
-    """(10,) periodic steady state at grid angle 0 (step 0), balanced grid, nominal load."""
+def operating_point(cfg: Config, load: float | None = None) -> np.ndarray:
+    """(10,) periodic steady state at grid angle 0 (step 0), balanced grid.
+
+    ``load``: the load torque per unit of ``tau_max`` (default: the drive's ``load_fraction``).
+    """
+    if load is not None and load != cfg.drive.load_fraction:
+        if not 0.0 <= load <= cfg.controller.torque_limit_factor:
+            raise ConfigError(f"load = {load} is invalid: must be in [0, controller.torque_limit_factor = "
+                              f"{cfg.controller.torque_limit_factor}] (per unit of tau_max)")
+        cfg = cfg.replace(drive=dataclasses.replace(cfg.drive, load_fraction=float(load)))
     return np.array(_operating_point(cfg))
+
+
+def initial_state(cfg: Config, profile: Profile) -> np.ndarray:
+    """(10,) the state a profile starts in: the steady state of its load (``profile.load``)."""
+    return operating_point(cfg, profile.load)

@@ -30,7 +30,7 @@ from ocp.params import Config, ConfigError, config_hash
 
 from .imc import N_MLP_IN, N_REN_IN, RpbModel
 
-__all__ = ["FORMAT", "MODEL_SECTIONS", "Checkpoint", "dims", "save", "load", "load_model"]
+__all__ = ["FORMAT", "MODEL_SECTIONS", "Checkpoint", "dims", "save", "load", "load_model", "load_controller"]
 
 FORMAT = "afe-rpb-checkpoint/1"
 #: the sections a trained controller depends on
@@ -151,3 +151,20 @@ def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_
                          "infinity); it cannot be used")
     model.load_state_dict({k: state[k].to(torch.float64) for k in expected})
     return model
+
+
+def load_controller(path: str | Path, cfg: Config) -> tuple[RpbModel, Config]:
+    """A checkpoint's model with the controller configuration it was trained with.
+
+    The drive and the base controller must be those of ``cfg``; the ``rpb``
+    section (dimensions, REN kind, input frame) is the checkpoint's own, so that
+    controllers of different architectures run in one suite. Returns the model
+    (float64) and ``cfg`` with that ``rpb`` section.
+    """
+    _, meta = _read(Path(path))
+    try:
+        stored = json.loads(meta["config"]).get("rpb", {})
+    except (KeyError, ValueError) as exc:
+        raise ValueError(f"checkpoint {path} has corrupt metadata: {exc}") from None
+    own = cfg.replace(rpb=Config.from_dict({"rpb": stored}).rpb)
+    return load_model(path, own, ("drive", "controller", "rpb")), own

@@ -33,30 +33,42 @@ from ocp.closed_loop import closed_loop_function, signals_function
 from ocp.params import Config
 from ocp.scenarios import Profile, disturbance
 
-from .checkpoint import load_model
+from .checkpoint import load_controller, load_model
 from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, state_base, window
 
-__all__ = ["SHIPPED", "controller_function", "imc_step_function", "controller_c", "rollout_c", "run_rpb"]
+__all__ = ["SHIPPED", "ROBUST", "controller_function", "imc_step_function", "controller_c", "rollout_c", "run_rpb",
+           "run_rpb_robust"]
 
 #: the shipped controller, trained with the defaults (``afe train``), see rpb/checkpoints/paper.json
 SHIPPED = Path(__file__).parent / "checkpoints" / "paper.safetensors"
+#: the robust controller (issue 16), trained with rpb/checkpoints/robust.toml, see rpb/checkpoints/robust.json
+ROBUST = Path(__file__).parent / "checkpoints" / "robust.safetensors"
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().to(torch.float64).numpy()
 
 
-def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: ca.SX,
+def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: ca.SX, dn: ca.SX,
              sig: ca.SX) -> tuple[ca.SX, ca.SX]:
     """``(u (2), x_next (n))`` of M_2 * M_inf at one step, as CasADi expressions."""
+    dq = cfg.rpb.inputs == "dq"
+    c, s = dn[1] / cfg.drive.V_g, dn[2] / cfg.drive.V_g  # the nominal grid's angle (rpb.inputs = 'dq')
+
+    def to_dq(a: ca.SX, b: ca.SX) -> list[ca.SX]:
+        return [c * a + s * b, c * b - s * a] if dq else [a, b]
+
     with torch.no_grad():
         m = model.ren.matrices()
     pre, D11, post = _np(m.pre), _np(m.D11), _np(m.post)
     n, q = model.ren.n_states, model.ren.n_neurons
     base = state_base(cfg)
-    meas = [eta[1], eta[2], eta[3], d[1], d[2]]  # REN_MEASURED
+    i_g, v_g = to_dq(eta[2], eta[3]), to_dq(d[1], d[2])
+    meas = [eta[1], *i_g, *v_g]  # REN_MEASURED (in the nominal dq frame with rpb.inputs = 'dq')
     scale = input_scale(cfg, REN_MEASURED).tolist()
-    ren_in = ca.vertcat(*[(eta[k] - hat[k]) / base[k] for k in range(10)],
+    ph = [eta[k] - hat[k] for k in range(10)]
+    ph[2:4] = to_dq(ph[2], ph[3])
+    ren_in = ca.vertcat(*[ph[k] / base[k] for k in range(10)],
                         *[sig * meas[k] * scale[k] for k in range(5)])
     b = ca.mtimes(ca.DM(pre), ca.vertcat(x, ren_in))
     ws: list[ca.SX] = []
@@ -67,14 +79,17 @@ def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: 
         ws.append(ca.tanh(v))
     out = ca.mtimes(ca.DM(post), ca.vertcat(x, *ws, ren_in))
     y, x_next = out[:2], out[2:2 + n]
-    m_in = [d[1], d[2], eta[1], eta[2], eta[3], d[0]]  # MLP_INPUTS
+    m_in = [*v_g, eta[1], *i_g, d[0]]  # MLP_INPUTS
     m_scale = input_scale(cfg, MLP_INPUTS).tolist()
     z = ca.vertcat(*[m_in[k] * m_scale[k] for k in range(6)])
     layers = model.mlp.params()
     for k, (W, bias) in enumerate(layers):
         z = ca.mtimes(ca.DM(_np(W)), z) + ca.DM(_np(bias))
         z = ca.tanh(z) if k == len(layers) - 1 else 1.0 / (1.0 + ca.exp(-z))
-    return y * z, x_next
+    u = y * z
+    if dq:
+        u = ca.vertcat(c * u[0] - s * u[1], s * u[0] + c * u[1])
+    return u, x_next
 
 
 def controller_function(model: RpbModel, cfg: Config) -> ca.Function:
@@ -86,7 +101,7 @@ def controller_function(model: RpbModel, cfg: Config) -> ca.Function:
     n = model.ren.n_states
     eta, hat, x = ca.SX.sym("eta", 10), ca.SX.sym("hat", 10), ca.SX.sym("x", n)
     d, dn, sig = ca.SX.sym("d", 3), ca.SX.sym("d_nom", 3), ca.SX.sym("sigma")
-    u, x_next = _ren_mlp(model, cfg, eta, hat, x, d, sig)
+    u, x_next = _ren_mlp(model, cfg, eta, hat, x, d, dn, sig)
     hat_next = closed_loop_function(cfg)(eta, u, dn)
     return ca.Function("rpb", [eta, hat, x, d, dn, sig], [u, x_next, hat_next],
                        ["eta", "hat", "x", "d", "d_nom", "sigma"], ["u", "x_next", "hat_next"])
@@ -216,3 +231,11 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
     if cf is not None:
         out.update(step_time_py=step_time, step_time_c=_step_times_c(cf, z, inp, n))
     return out
+
+
+def run_rpb_robust(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+                   checkpoint: str | Path | None = None, **_: Any) -> dict[str, np.ndarray]:
+    """:func:`run_rpb` with the robust controller (:data:`ROBUST`, or ``checkpoint``), in the ``rpb``
+    configuration it was trained with (:func:`rpb.checkpoint.load_controller`)."""
+    model, own = load_controller(checkpoint if checkpoint is not None else ROBUST, cfg)
+    return run_rpb(own, profile, eta0, plant_cfg=plant_cfg or cfg, model=model)

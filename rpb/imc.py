@@ -19,6 +19,15 @@ prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
 - ``u_t = M_2 * M_inf`` elementwise, the offset added to the base modulation
   before the saturation (the ``u`` input of :mod:`ocp.closed_loop`).
 
+With ``rpb.inputs = 'dq'`` every vector input (``i_g``, ``v_g`` and the current
+components of ``p_hat``) is expressed in the nominal grid's rotating frame (the
+angle of ``v_g_nominal``, which the internal model already has) and ``u`` is
+computed in that frame and rotated back: the controller then treats a fault
+the same way at every angle of the grid period, and a fault on phase A as the
+phase-C fault a third of a period later. Rotations keep norms, so the bounds
+on ``M_2`` and ``M_inf`` and the zero offset in nominal operation are those of
+the alpha-beta controller.
+
 All controller inputs are per unit; ``eta_base`` (:func:`state_base`) is the
 per-unit base of each state.
 """
@@ -34,18 +43,19 @@ import torch
 import torch._functorch.config
 from torch import Tensor, nn
 
-from ocp.backends import TORCH
-from ocp.closed_loop import torch_rows
-from ocp.loss import stage_terms
+from ocp.backends import NUMPY, TORCH
+from ocp.closed_loop import simulate, torch_rows
+from ocp.loss import stage_loss, stage_terms
 from ocp.params import Config
 from ocp.per_unit import E_F, state_scale
 from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
+from ocp.steady_state import initial_state
 
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "make_batch", "make_step",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "base_stage_loss", "make_batch", "make_step", "n_terms",
            "Rollout", "rollout"]
 
 N_REN_IN = 15
@@ -142,23 +152,49 @@ class Batch:
     d_nom: Tensor
     sigma: Tensor
     eta0: Tensor
+    base_loss: Tensor | None = None
 
     def to(self, dtype: torch.dtype) -> "Batch":
-        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype))
+        bl = None if self.base_loss is None else self.base_loss.to(dtype)
+        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype), bl)
 
     def select(self, idx: Tensor | slice) -> "Batch":
         """The samples ``idx`` (the last axis)."""
-        return Batch(self.d[..., idx], self.d_nom[..., idx], self.sigma[..., idx], self.eta0[..., idx])
+        bl = None if self.base_loss is None else self.base_loss[..., idx]
+        return Batch(self.d[..., idx], self.d_nom[..., idx], self.sigma[..., idx], self.eta0[..., idx], bl)
 
 
-def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> Batch:
-    """Stack the profiles (same horizon) of a batch; every sample starts at ``eta0`` (10,). float64."""
+def base_stage_loss(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> np.ndarray:
+    """(T, 1, B) stage loss ``l_t`` of the base controller alone (u = 0) at steps 1..T of each profile.
+
+    ``eta0`` (10, B): each sample's initial state. The reference of ``train.worse_weight``.
+    """
+    out = []
+    for k, pr in enumerate(profiles):
+        eta = simulate(cfg, eta0[:, k], disturbance(pr, cfg.drive), with_signals=False)["eta"][1:]
+        out.append(stage_loss(eta[:, 1], np.hypot(eta[:, 2], eta[:, 3]), cfg, NUMPY))
+    return np.stack(out, axis=1)[:, None, :]
+
+
+def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray | None = None) -> Batch:
+    """Stack the profiles (same horizon) of a batch. float64.
+
+    Every sample starts at ``eta0`` (10,), or, by default, in the steady state of its own load
+    (:func:`ocp.steady_state.initial_state`). With ``train.worse_weight > 0`` the batch carries the
+    base controller's stage loss (:func:`base_stage_loss`).
+    """
     p = cfg.drive
     d = np.stack([disturbance(pr, p) for pr in profiles], axis=2)
     d_nom = np.stack([disturbance(pr, p, nominal=True) for pr in profiles], axis=2)
     sigma = window(np.transpose(d[:, 1:], (2, 0, 1)), cfg).T[:, None, :]
-    eta = np.repeat(np.asarray(eta0, dtype=float).reshape(10, 1), len(profiles), axis=1)
-    return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in (d, d_nom, sigma, eta)))
+    if eta0 is None:
+        eta = np.stack([initial_state(cfg, pr) for pr in profiles], axis=1)
+    else:
+        eta = np.repeat(np.asarray(eta0, dtype=float).reshape(10, 1), len(profiles), axis=1)
+    arrays = [d, d_nom, sigma, eta]
+    if cfg.train.worse_weight > 0:
+        arrays.append(base_stage_loss(cfg, profiles, eta))
+    return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in arrays))
 
 
 StepFn = Callable[..., tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]
@@ -167,9 +203,11 @@ StepFn = Callable[..., tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]
 def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.float64, unroll: int = 1) -> StepFn:
     """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
 
-    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers) ->
-    (eta_next, hat_next, x_next, u (unroll, 2, B; detached), loss_terms (3,) summed over the batch and the steps)``
-    with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those steps.
+    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers[, lb]) ->
+    (eta_next, hat_next, x_next, u (unroll, 2, B; detached), loss_terms (n_terms(cfg),) summed over the batch
+    and the steps)`` with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those
+    steps; with ``train.worse_weight > 0`` also ``lb`` (unroll, 1, B), the base controller's stage loss,
+    and a fourth term ``worse_weight * relu(l_t - lb_t)``.
 
     With ``compile`` the whole step, the equilibrium layer's forward and
     backward recursions included, is ``torch.compile``-d into fused kernels
@@ -182,20 +220,39 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     base = torch.tensor(state_base(cfg), **col)[:, None]
     s_scale = torch.tensor(input_scale(cfg, REN_MEASURED), **col)[:, None]
     m_scale = torch.tensor(input_scale(cfg, MLP_INPUTS), **col)[:, None]
+    dq, V_g = cfg.rpb.inputs == "dq", cfg.drive.V_g
+    worse = cfg.train.worse_weight
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
-            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
-        meas = torch.cat([eta[1:4], d_t[1:3]], dim=0)  # v_dc, i_a, i_b, v_a, v_b
-        ren_in = torch.cat([(eta - hat) / base, sig_t * meas * s_scale], dim=0)
+            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], lb_t: Tensor | None = None):
+        if dq:
+            # cos and sin of the nominal grid's angle (|v_g_nominal| = V_g); the order of REN_MEASURED
+            # and MLP_INPUTS with each alpha-beta pair in that frame
+            c, s = dn_t[1:2] / V_g, dn_t[2:3] / V_g
+
+            def to_dq(v: Tensor) -> Tensor:
+                return torch.cat([c * v[0:1] + s * v[1:2], c * v[1:2] - s * v[0:1]], dim=0)
+
+            i_dq, v_dq, ph = to_dq(eta[2:4]), to_dq(d_t[1:3]), eta - hat
+            p_hat = torch.cat([ph[0:2], to_dq(ph[2:4]), ph[4:]], dim=0)
+            ren_in = torch.cat([p_hat / base, sig_t * torch.cat([eta[1:2], i_dq, v_dq], dim=0) * s_scale], dim=0)
+            mlp_in = torch.cat([v_dq, eta[1:2], i_dq, d_t[:1]], dim=0) * m_scale
+        else:
+            meas = torch.cat([eta[1:4], d_t[1:3]], dim=0)  # v_dc, i_a, i_b, v_a, v_b
+            ren_in = torch.cat([(eta - hat) / base, sig_t * meas * s_scale], dim=0)
+            mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in)
-        mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         u = y * mlp_forward(list(mlp_layers), mlp_in)
+        if dq:
+            u = torch.cat([c * u[0:1] - s * u[1:2], s * u[0:1] + c * u[1:2]], dim=0)
         # plant and internal model in one batched call on rows of 2B: same state and u, real vs nominal
         # grid; feature-major throughout, so the rows stay contiguous and nothing is transposed
         rows = torch_rows(torch.cat([eta, eta], 1).unbind(0), torch.cat([u, u], 1).unbind(0),
                           torch.cat([d_t, dn_t], 1).unbind(0), cfg)
         eta_next, hat_next = torch.stack(rows).chunk(2, dim=1)
         terms = stage_terms(eta_next[1], norm2(TORCH, eta_next[2], eta_next[3]), cfg, TORCH)
+        if lb_t is not None:
+            terms = (*terms, worse * torch.relu(terms[0] + terms[1] + terms[2] - lb_t[0]))
         return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
 
     def step(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
@@ -209,7 +266,23 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         # for it to materialise and add
         return eta, hat, x, torch.stack(us).detach(), total
 
-    return _compiled(step) if compile else step
+    def step_worse(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
+                   ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], lb: Tensor):
+        us, total = [], 0.0
+        for k in range(unroll):
+            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, lb[k])
+            us.append(u)
+            total = total + terms
+        return eta, hat, x, torch.stack(us).detach(), total
+
+    chosen = step_worse if worse > 0 else step
+    return _compiled(chosen) if compile else chosen
+
+
+def n_terms(cfg: Config) -> int:
+    """Loss terms of a training rollout: nominal, v_dc barrier, |i_g| barrier (and ``worse`` with
+    ``train.worse_weight > 0``)."""
+    return 4 if cfg.train.worse_weight > 0 else 3
 
 
 def _compiled(step: StepFn) -> StepFn:
@@ -241,8 +314,9 @@ def _compiled(step: StepFn) -> StepFn:
 
 @dataclass(frozen=True)
 class Rollout:
-    """Result of :func:`rollout`: ``loss_terms`` (3,) means over steps 1..T and samples
-    (nominal, v_dc barrier, |i_g| barrier); ``eta`` (T+1, B, 10) and ``u`` (T, B, 2) when kept."""
+    """Result of :func:`rollout`: ``loss_terms`` (:func:`n_terms`,) means over steps 1..T and samples
+    (nominal, v_dc barrier, |i_g| barrier[, worse than base]); ``eta`` (T+1, B, 10) and ``u`` (T, B, 2)
+    when kept."""
 
     loss_terms: Tensor
     eta: Tensor | None = None
@@ -253,14 +327,18 @@ class Rollout:
         return self.loss_terms.sum()
 
 
-def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: bool = False) -> Rollout:
+def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: bool = False,
+            n_total: int | None = None) -> Rollout:
     """Simulate the closed loop with rPB over the batch (BPTT-ready when grad is enabled).
 
     ``step`` comes from :func:`make_step` with the same ``unroll``, which must
     divide the horizon. The REN's derived matrices are built once here, not
     per step. Python's cyclic garbage collector is paused meanwhile: its
     passes over the growing autograd graph doubled the forward time, and the
-    graph holds no cycles for it to free.
+    graph holds no cycles for it to free. ``n_total`` (default B) is the number
+    of samples the mean is over: the whole mini-batch when this batch is one
+    process's slice of it (:mod:`rpb.distributed`), so that the processes'
+    losses and gradients add up to the mini-batch's.
     """
     T, _, B = batch.d.shape
     if T % unroll:
@@ -273,14 +351,16 @@ def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: 
         # inputs that require grad from the first call on: a compiled step then sees one
         # kind of input at every call and compiles one graph, not two (the extra grads are tiny)
         eta, hat, x = (v.clone().requires_grad_() for v in (eta, hat, x))
-    total = eta.new_zeros(3)
+    total = eta.new_zeros(3 if batch.base_loss is None else 4)
+    extra = () if batch.base_loss is None else (batch.base_loss,)
     etas, us = [eta], []
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:
         for t in range(0, T, unroll):
             sl = slice(t, t + unroll)
-            eta, hat, x, u, terms = step(eta, hat, x, batch.d[sl], batch.d_nom[sl], batch.sigma[sl], mats, layers)
+            eta, hat, x, u, terms = step(eta, hat, x, batch.d[sl], batch.d_nom[sl], batch.sigma[sl], mats, layers,
+                                         *(e[sl] for e in extra))
             total = total + terms
             if keep:
                 etas.append(eta)
@@ -288,7 +368,7 @@ def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: 
     finally:
         if gc_was_enabled:
             gc.enable()
-    res = total / (T * B)
+    res = total / (T * (B if n_total is None else n_total))
     if keep:
         if unroll != 1:
             raise ValueError("keep=True needs unroll = 1 (the intermediate states of a call are not returned)")

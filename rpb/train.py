@@ -1,6 +1,8 @@
-"""BPTT training of rPB on the paper's fault set (``afe train``).
+"""BPTT training of rPB (``afe train``) on the paper's fault set or, with
+``scenarios.train_set = 'robust'``, on the robust one (:func:`ocp.scenarios.fault_set`).
 
-One epoch is one pass over the training faults in mini-batches of
+The run is a :class:`Trainer` stepped through its named steps (start or
+restore, then per epoch train, validate, record, save). One epoch is one pass over the training faults in mini-batches of
 ``train.batch`` samples (shuffled with a seeded generator; the defaults, 100
 of the 300 faults, give three Adam steps per epoch). The learning rate is ``train.lr``
 or, with ``train.lr_schedule = 'cosine'``, decays from it to ``train.lr_min``
@@ -13,7 +15,9 @@ on training faults) and the best one so far is written to ``best.safetensors``.
 Every ``train.checkpoint_every`` epochs and at the end the whole training
 state (model, Adam state, RNG state, epoch, best, history) goes to
 ``last.safetensors``; ``resume`` continues from it and gives bit for bit the
-run that was never interrupted (same machine, same thread count).
+run that was never interrupted (same machine, same thread count, same
+number of processes). With ``nproc`` > 1 (or under ``torchrun``) the processes
+share every mini-batch (:mod:`rpb.distributed`).
 """
 
 from __future__ import annotations
@@ -21,25 +25,26 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import Tensor
 from tqdm import tqdm
 
 from ocp.params import Config, ConfigError, config_hash
 from ocp.scenarios import fault_set
-from ocp.steady_state import operating_point
 
 from . import checkpoint
-from .imc import Batch, RpbModel, StepFn, make_batch, make_step, rollout
+from .distributed import SINGLE, Group, from_env, spawn
+from .imc import RpbModel, make_batch, make_step, n_terms, rollout
 
-__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "learning_rate", "train"]
+__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "Trainer", "learning_rate", "train"]
 
 #: sections a training run depends on (a resume must match them; ``train.epochs`` may change)
 TRAIN_SECTIONS = ("drive", "controller", "loss", "scenarios", "rpb", "train")
-TERMS = ("nom", "v", "i")
+TERMS = ("nom", "v", "i", "worse")
 #: sections an ``init`` checkpoint must match
 INIT_SECTIONS = ("drive", "controller", "rpb")
 #: training precision: float32 runs the compiled step ~1.4x faster than float64 (benchmarks/train_step.py);
@@ -91,13 +96,193 @@ def _load_optim(opt: torch.optim.Optimizer, ckpt: checkpoint.Checkpoint, groups:
     opt.load_state_dict({"state": state, "param_groups": json.loads(groups)})
 
 
-def _evaluate(model: RpbModel, batch: Batch, step: StepFn, unroll: int) -> float:
-    with torch.no_grad():
-        return float(rollout(model, batch, step, unroll).loss)
+@dataclass
+class _State:
+    """What a run carries from epoch to epoch (and what ``last.safetensors`` stores)."""
+
+    model: RpbModel
+    opt: torch.optim.Optimizer
+    shuffle: torch.Generator
+    epoch: int = 0
+    best_val: float = float("inf")
+    best_epoch: int = -1
+    history: list[dict[str, Any]] = field(default_factory=list)
+    seconds: float = 0.0
+    schedule_epochs: int = 0
+
+
+class Trainer:
+    """One training run in named steps: :meth:`start` (or :meth:`restore`), then per epoch
+    :meth:`train_epoch`, :meth:`validate` and :meth:`record`.
+
+    In a process group (:mod:`rpb.distributed`) every process runs the same
+    steps on its slice of each mini-batch; only the main process writes files.
+    """
+
+    def __init__(self, cfg: Config, out: Path, *, init: str | Path | None = None, compile: bool = True,
+                 group: Group = SINGLE) -> None:
+        tp = cfg.train
+        self.cfg, self.init, self.group = cfg, init, group
+        self.last_path, self.best_path = out / "last.safetensors", out / "best.safetensors"
+        torch.set_num_threads(tp.threads)
+        robust = cfg.scenarios.train_set == "robust"
+        heldout = fault_set(cfg, "robust_heldout" if robust else "heldout")
+        if tp.n_val > len(heldout):
+            raise ConfigError(f"train.n_val = {tp.n_val} is invalid: the held-out set has {len(heldout)} faults")
+        self.train_set = make_batch(cfg, fault_set(cfg, "robust" if robust else "train")).to(TRAIN_DTYPE)
+        self.val_set = make_batch(cfg, heldout[:tp.n_val]).to(TRAIN_DTYPE)
+        self.n = self.train_set.eta0.shape[1]
+        self.batch_size = min(tp.batch, self.n)
+        self.steps_per_epoch = -(-self.n // self.batch_size)
+        self.unroll = tp.unroll if self.train_set.d.shape[0] % tp.unroll == 0 else 1
+        self.step = make_step(cfg, compile=compile, dtype=TRAIN_DTYPE, unroll=self.unroll)
+        self.val_step = make_step(cfg, compile=compile, dtype=TRAIN_DTYPE, unroll=self.unroll)
+
+    def start(self) -> _State:
+        """A new run: the seeded initialisation (or ``init``'s weights), a fresh Adam state."""
+        tp = self.cfg.train
+        model = RpbModel(self.cfg, seed=tp.seed)
+        if self.init is not None:
+            # the loss may differ (fine-tuning on another loss); the model it acts in may not
+            model.load_state_dict(checkpoint.load_model(self.init, self.cfg, INIT_SECTIONS).state_dict())
+        model = model.to(TRAIN_DTYPE)
+        opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
+        return _State(model, opt, torch.Generator().manual_seed(tp.seed + 1), schedule_epochs=tp.epochs)
+
+    def restore(self) -> _State:
+        """The run saved in ``last.safetensors`` (a ConfigError when its configuration differs)."""
+        state = self.start()
+        ckpt = checkpoint.load(self.last_path, self.cfg)
+        info = ckpt.meta["info"]
+        if info.get("resume_key") != _resume_key(self.cfg):
+            raise ConfigError(f"{self.last_path} belongs to a run with another configuration (scenarios, rpb or "
+                              f"train sections differ); start a new run with --out elsewhere")
+        state.model.load_state_dict(ckpt.group("model"))
+        _load_optim(state.opt, ckpt, info["param_groups"])
+        state.shuffle.set_state(ckpt.tensors["rng.shuffle"])
+        state.epoch, state.best_val, state.best_epoch = info["epoch"], info["best_val"], info["best_epoch"]
+        state.history, state.seconds = info["history"], info["seconds"]
+        state.schedule_epochs = info["schedule_epochs"]
+        return state
+
+    def lr(self, state: _State, j: int) -> float:
+        """The learning rate of mini-batch ``j`` of the current epoch."""
+        tp = self.cfg.train
+        if tp.lr_schedule == "constant":
+            return tp.lr
+        return learning_rate(state.epoch * self.steps_per_epoch + j, state.schedule_epochs * self.steps_per_epoch,
+                             tp.lr, tp.lr_min)
+
+    def adam_step(self, state: _State, idx: Tensor, lr: float) -> Tensor:
+        """Forward, backward and one Adam step on the mini-batch ``idx``; its loss terms (summed over it)."""
+        for group in state.opt.param_groups:
+            group["lr"] = lr
+        mine = self.group.shard(idx)
+        res = rollout(state.model, self.train_set.select(mine), self.step, self.unroll, n_total=len(idx))
+        state.opt.zero_grad(set_to_none=True)
+        if self.group.world == 1:
+            self._check(res.loss, state, idx)
+            res.loss.backward()
+            terms = res.loss_terms.detach()
+        else:
+            res.loss.backward()
+            terms = res.loss_terms.detach().clone()
+            grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in state.model.parameters()]
+            self.group.all_sum([*grads, terms])
+            for p, g in zip(state.model.parameters(), grads):
+                p.grad = g
+            self._check(terms.sum(), state, idx)
+        state.opt.step()
+        return terms * len(idx)
+
+    def _check(self, loss: Tensor, state: _State, idx: Tensor) -> None:
+        if not torch.isfinite(loss):
+            k = int(idx.min())
+            raise DivergedError(f"the training loss became {float(loss.detach())} at epoch {state.epoch + 1} "
+                                f"(samples {k}..{k + len(idx) - 1}); the last checkpoint is {self.last_path}")
+
+    def train_epoch(self, state: _State) -> tuple[list[float], float]:
+        """One pass over the training set in shuffled mini-batches: mean loss terms and the last lr."""
+        perm = torch.randperm(self.n, generator=state.shuffle)
+        sums = torch.zeros(n_terms(self.cfg), dtype=TRAIN_DTYPE)
+        lr = self.cfg.train.lr
+        for j, k in enumerate(range(0, self.n, self.batch_size)):
+            lr = self.lr(state, j)
+            sums += self.adam_step(state, perm[k:k + self.batch_size], lr)
+        return (sums / self.n).tolist(), lr
+
+    def validate(self, state: _State) -> float:
+        """The loss on the validation faults (no gradients), a DivergedError when not finite."""
+        idx = torch.arange(self.val_set.eta0.shape[1])
+        with torch.no_grad():
+            res = rollout(state.model, self.val_set.select(self.group.shard(idx)), self.val_step, self.unroll,
+                          n_total=len(idx))
+            total = res.loss_terms.clone()
+        self.group.all_sum([total])
+        val = float(total.sum())
+        if not math.isfinite(val):
+            raise DivergedError(f"the validation loss became {val} at epoch {state.epoch + 1}; "
+                                f"the last checkpoint is {self.last_path}")
+        return val
+
+    def record(self, state: _State, terms: list[float], val: float, lr: float, seconds: float) -> None:
+        """Close the epoch: history, the best checkpoint when ``val`` improved."""
+        state.epoch += 1
+        state.seconds += seconds
+        if val < state.best_val:
+            state.best_val, state.best_epoch = val, state.epoch
+            if self.group.main:
+                checkpoint.save(self.best_path, self.cfg, state.model,
+                                {"epoch": state.epoch, "val": val, "train_terms": terms})
+        state.history.append({"epoch": state.epoch, **dict(zip(TERMS, terms)), "val": val, "lr": lr})
+
+    def save_last(self, state: _State) -> None:
+        """The whole training state to ``last.safetensors`` (main process)."""
+        if not self.group.main:
+            return
+        tensors, groups = _optim_tensors(state.opt)
+        tensors["rng.shuffle"] = state.shuffle.get_state()
+        info = {"epoch": state.epoch, "best_val": state.best_val, "best_epoch": state.best_epoch,
+                "history": state.history, "seconds": state.seconds, "param_groups": groups,
+                "resume_key": _resume_key(self.cfg), "schedule_epochs": state.schedule_epochs,
+                "init": str(self.init) if self.init is not None else None, "nproc": self.group.world}
+        checkpoint.save(self.last_path, self.cfg, state.model, info, tensors)
+
+
+def _result(trainer_out: Path, n_epochs: int) -> TrainResult:
+    """The :class:`TrainResult` of the run saved under ``trainer_out`` (what a spawned run reports back)."""
+    info = json.loads(checkpoint._read(trainer_out / "last.safetensors")[1]["info"])
+    return TrainResult(trainer_out / "best.safetensors", trainer_out / "last.safetensors", n_epochs,
+                       info["best_epoch"], info["best_val"], info["seconds"], info["history"])
+
+
+def _run(group: Group, cfg: Config, out: Path, resume: bool, n_epochs: int, init: str | Path | None,
+         compile: bool, progress: bool) -> TrainResult:
+    trainer = Trainer(cfg, out, init=init, compile=compile, group=group)
+    state = trainer.restore() if resume else trainer.start()
+    if state.epoch >= n_epochs:
+        raise ConfigError(f"{trainer.last_path} already has {state.epoch} epochs; pass --epochs N with N > "
+                          f"{state.epoch} to train further")
+    bar = tqdm(range(state.epoch, n_epochs), initial=state.epoch, total=n_epochs, desc="train", unit="epoch",
+               disable=not (progress and group.main), dynamic_ncols=True)
+    for _ in bar:
+        t0 = time.perf_counter()
+        terms, lr = trainer.train_epoch(state)
+        val = trainer.validate(state)
+        trainer.record(state, terms, val, lr, time.perf_counter() - t0)
+        bar.set_postfix(nom=f"{terms[0]:.3g}", v=f"{terms[1]:.3g}", i=f"{terms[2]:.3g}", val=f"{val:.4g}",
+                        lr=f"{lr:.2g}", best=f"{state.best_val:.4g}@{state.best_epoch}")
+        if state.epoch % cfg.train.checkpoint_every == 0 or state.epoch == n_epochs:
+            trainer.save_last(state)
+    bar.close()
+    group.barrier()
+    return TrainResult(trainer.best_path, trainer.last_path, n_epochs, state.best_epoch, state.best_val,
+                       state.seconds, state.history)
 
 
 def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | None = None,
-          init: str | Path | None = None, compile: bool = True, progress: bool = True) -> TrainResult:
+          init: str | Path | None = None, compile: bool = True, progress: bool = True,
+          nproc: int = 1) -> TrainResult:
     """Train rPB and write ``best.safetensors`` and ``last.safetensors`` under ``out``.
 
     Parameters
@@ -113,103 +298,29 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         schedule stays the one of ``train.epochs`` (of the original run when resuming)
     compile : ``torch.compile`` the step (fast; off in tests, where compiling costs more than it saves)
     progress : show a tqdm bar with the loss terms
+    nproc : processes on this machine that share each mini-batch (:mod:`rpb.distributed`, gloo), each
+        with ``train.threads`` threads; the weights equal the one-process run's to float32 rounding.
+        Under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) the run joins that group instead
+        and ``nproc`` must be 1.
 
     Raises
     ------
     DivergedError naming the epoch when the loss is NaN or infinite; ConfigError when a resume
     does not match the run it continues.
     """
-    tp = cfg.train
-    n_epochs = tp.epochs if epochs is None else epochs
+    n_epochs = cfg.train.epochs if epochs is None else epochs
     if n_epochs < 1:
         raise ConfigError(f"epochs = {n_epochs} is invalid: must be an integer >= 1")
-    out = Path(out)
-    last_path, best_path = out / "last.safetensors", out / "best.safetensors"
-    torch.set_num_threads(tp.threads)
-    dtype = TRAIN_DTYPE
-    eta0 = operating_point(cfg)
-    train_set = make_batch(cfg, fault_set(cfg, "train"), eta0).to(dtype)
-    heldout = fault_set(cfg, "heldout")
-    if tp.n_val > len(heldout):
-        raise ConfigError(f"train.n_val = {tp.n_val} is invalid: the held-out set has {len(heldout)} faults")
-    val_set = make_batch(cfg, heldout[:tp.n_val], eta0).to(dtype)
-    n = train_set.eta0.shape[1]
-    batch_size = min(tp.batch, n)
-    steps_per_epoch = -(-n // batch_size)
-
+    if nproc < 1:
+        raise ConfigError(f"nproc = {nproc} is invalid: must be an integer >= 1")
     if resume and init is not None:
         raise ConfigError("--init starts a new run from a checkpoint's weights; --resume continues one: not both")
-    model = RpbModel(cfg, seed=tp.seed)
-    if init is not None:
-        # the loss may differ (fine-tuning on another loss); the model it acts in may not
-        model.load_state_dict(checkpoint.load_model(init, cfg, INIT_SECTIONS).state_dict())
-    model = model.to(dtype)
-    opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
-    shuffle = torch.Generator().manual_seed(tp.seed + 1)
-    start, best_val, best_epoch, history, elapsed = 0, float("inf"), -1, [], 0.0
-    schedule_epochs = tp.epochs
-    if resume:
-        ckpt = checkpoint.load(last_path, cfg)
-        info = ckpt.meta["info"]
-        if info.get("resume_key") != _resume_key(cfg):
-            raise ConfigError(f"{last_path} belongs to a run with another configuration (scenarios, rpb or "
-                              f"train sections differ); start a new run with --out elsewhere")
-        model.load_state_dict(ckpt.group("model"))
-        _load_optim(opt, ckpt, info["param_groups"])
-        shuffle.set_state(ckpt.tensors["rng.shuffle"])
-        start, best_val, best_epoch = info["epoch"], info["best_val"], info["best_epoch"]
-        history, elapsed = info["history"], info["seconds"]
-        schedule_epochs = info["schedule_epochs"]
-        if start >= n_epochs:
-            raise ConfigError(f"{last_path} already has {start} epochs; pass --epochs N with N > {start} "
-                              f"to train further")
-
-    unroll = tp.unroll if train_set.d.shape[0] % tp.unroll == 0 else 1
-    step = make_step(cfg, compile=compile, dtype=dtype, unroll=unroll)
-    val_step = make_step(cfg, compile=compile, dtype=dtype, unroll=unroll)
-
-    def save_state(epoch: int) -> None:
-        tensors, groups = _optim_tensors(opt)
-        tensors["rng.shuffle"] = shuffle.get_state()
-        info = {"epoch": epoch, "best_val": best_val, "best_epoch": best_epoch, "history": history,
-                "seconds": elapsed, "param_groups": groups, "resume_key": _resume_key(cfg),
-                "schedule_epochs": schedule_epochs, "init": str(init) if init is not None else None}
-        checkpoint.save(last_path, cfg, model, info, tensors)
-
-    bar = tqdm(range(start, n_epochs), initial=start, total=n_epochs, disable=not progress, desc="train",
-               unit="epoch", dynamic_ncols=True)
-    for epoch in bar:
-        t0 = time.perf_counter()
-        perm = torch.randperm(n, generator=shuffle)
-        sums = torch.zeros(3, dtype=dtype)
-        for j, k in enumerate(range(0, n, batch_size)):
-            lr = tp.lr if tp.lr_schedule == "constant" else learning_rate(
-                epoch * steps_per_epoch + j, schedule_epochs * steps_per_epoch, tp.lr, tp.lr_min)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            idx = perm[k:k + batch_size]
-            res = rollout(model, train_set.select(idx), step, unroll)
-            loss = res.loss
-            if not torch.isfinite(loss):
-                raise DivergedError(f"the training loss became {float(loss.detach())} at epoch {epoch + 1} "
-                                    f"(samples {k}..{k + len(idx) - 1}); the last checkpoint is {last_path}")
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            sums += res.loss_terms.detach() * len(idx)
-        terms = (sums / n).tolist()
-        val = _evaluate(model, val_set, val_step, unroll)
-        if not torch.isfinite(torch.tensor(val)):
-            raise DivergedError(f"the validation loss became {val} at epoch {epoch + 1}; "
-                                f"the last checkpoint is {last_path}")
-        elapsed += time.perf_counter() - t0
-        if val < best_val:
-            best_val, best_epoch = val, epoch + 1
-            checkpoint.save(best_path, cfg, model, {"epoch": epoch + 1, "val": val, "train_terms": terms})
-        history.append({"epoch": epoch + 1, **dict(zip(TERMS, terms)), "val": val, "lr": lr})
-        bar.set_postfix(nom=f"{terms[0]:.3g}", v=f"{terms[1]:.3g}", i=f"{terms[2]:.3g}", val=f"{val:.4g}",
-                        lr=f"{lr:.2g}", best=f"{best_val:.4g}@{best_epoch}")
-        if (epoch + 1) % tp.checkpoint_every == 0 or epoch + 1 == n_epochs:
-            save_state(epoch + 1)
-    bar.close()
-    return TrainResult(best_path, last_path, n_epochs, best_epoch, best_val, elapsed, history)
+    out = Path(out)
+    group = from_env()
+    if group.world > 1 and nproc > 1:
+        raise ConfigError(f"nproc = {nproc} under torchrun (WORLD_SIZE = {group.world}): torchrun starts the "
+                          f"processes (--nproc-per-node); leave --nproc at 1")
+    if nproc == 1:
+        return _run(group, cfg, out, resume, n_epochs, init, compile, progress)
+    spawn(_run, nproc, cfg, out, resume, n_epochs, init, compile, progress)
+    return _result(out, n_epochs)

@@ -25,6 +25,13 @@ def test_families_follow_the_config_and_every_scenario_has_a_fault_inside_it() -
     assert len(names) == len(set(names))
 
 
+def test_family_sizes() -> None:
+    sizes = {f: len(family(CFG, f)) for f in FAMILIES}
+    assert sizes == {"test": 1, "test_first": 1, "heldout": CFG.scenarios.n_heldout, "symmetric": 3,
+                     "two_phase": 3, "load": 3, "mismatch": 4, "phase_a": 9, "phase_b": 9, "angle": 7,
+                     "partial_load": 8, "robust": 20}
+
+
 def test_test_first_is_the_first_fault_and_its_recovery() -> None:
     (sc,) = family(CFG, "test_first")
     first = ocp_scenarios.test_profile(CFG).faults[0]
@@ -55,3 +62,17 @@ def test_select_indices_and_order() -> None:
 def test_select_rejects_bad_specs(spec: str) -> None:
     with pytest.raises(ConfigError):
         select(CFG, [spec])
+
+
+def test_issue16_families_cover_phases_angles_and_loads() -> None:
+    period = CFG.drive.steps_per_period
+    for ph in ("phase_a", "phase_b"):
+        assert {f.kind for s in family(CFG, ph) for f in s.profile.faults} == {ph}
+    starts = {s.profile.faults[0].start - CFG.scenarios.fault_start for s in family(CFG, "angle")}
+    assert len(starts) == 7 and all(0 < k < period for k in starts)  # seven other angles of the period
+    loads = {s.profile.load for s in family(CFG, "partial_load")}
+    assert loads == {0.3, 0.5, 0.7, 1.0}
+    robust = family(CFG, "robust")
+    train_names = {(p.faults, p.load) for p in ocp_scenarios.fault_set(CFG, "robust")}
+    assert not any((s.profile.faults, s.profile.load) in train_names for s in robust)  # held-out draws
+    assert "load 0.30 tau_max" in family(CFG, "partial_load")[0].describe()

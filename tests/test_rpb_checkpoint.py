@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 import torch
 
@@ -112,3 +113,25 @@ def test_key_missing_from_an_older_checkpoint_counts_as_its_default(tmp_path, sa
     checkpoint.load_model(old, SMALL)
     with pytest.raises(ConfigError, match=r"rpb\.gamma = 0\.0 in the checkpoint, 0\.5 in the config"):
         checkpoint.load_model(old, Config(rpb=RenParams(n_states=4, n_neurons=3, gamma=0.5)))
+
+
+def test_load_controller_adopts_the_checkpoints_rpb_section(tmp_path, eta0):
+    """A dq-input checkpoint runs in a suite whose config has the paper's rpb section (rpb-robust)."""
+    import dataclasses
+
+    from ocp.scenarios import phase_drop
+    from rpb.checkpoint import load_controller, save
+    from rpb.export import run_rpb_robust
+    from rpb.imc import RpbModel
+
+    base_cfg = Config()
+    own = base_cfg.replace(rpb=dataclasses.replace(base_cfg.rpb, inputs="dq", init_std=0.3))
+    path = save(tmp_path / "dq.safetensors", own, RpbModel(own, seed=4))
+    model, got = load_controller(path, base_cfg)
+    assert got.rpb == own.rpb and got.drive == base_cfg.drive
+    prof = phase_drop(300, 50, 250, 1.0, "phase_b")
+    traj = run_rpb_robust(base_cfg, prof, eta0, checkpoint=path)
+    assert np.abs(traj["u"]).max() > 0.01
+    other = base_cfg.replace(drive=dataclasses.replace(base_cfg.drive, C=5e-3))
+    with pytest.raises(ConfigError, match="drive.C"):
+        load_controller(path, other)

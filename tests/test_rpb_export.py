@@ -12,12 +12,13 @@ from rpb.imc import RpbModel, make_batch, make_step, rollout
 from rpb.ren import ContractingREN, L2GainREN
 
 
-@pytest.mark.parametrize("gamma", [0.0, 1.0])  # the contracting REN; the L2-gain REN
-def test_torch_and_casadi_agree_over_a_fault(eta0, gamma):
-    cfg = Config(rpb=RenParams(init_std=0.3, gamma=gamma))  # default dimensions, weights large enough to act strongly
+@pytest.mark.parametrize("gamma, inputs", [(0.0, "alphabeta"), (1.0, "alphabeta"), (0.0, "dq")])
+def test_torch_and_casadi_agree_over_a_fault(eta0, gamma, inputs):
+    # default dimensions, weights large enough to act strongly; the contracting REN, the L2-gain REN, dq inputs
+    cfg = Config(rpb=RenParams(init_std=0.3, gamma=gamma, inputs=inputs))
     model = RpbModel(cfg, seed=1)
     assert isinstance(model.ren, L2GainREN if gamma > 0 else ContractingREN)
-    prof = phase_drop(600, 100, 400, 0.8)
+    prof = phase_drop(600, 100, 400, 0.8, "phase_a" if inputs == "dq" else "phase_c")
     with torch.no_grad():
         r = rollout(model, make_batch(cfg, [prof], eta0), make_step(cfg), keep=True)
     res = run_rpb(cfg, prof, eta0, model=model)
@@ -58,3 +59,28 @@ def test_generated_c_gives_the_casadi_and_torch_u_over_a_fault(eta0):
                                _rows(res["d_nom"])[None], _rows(res["sigma"][:, None])[None],
                                model.ren.matrices().as_tuple(), tuple(model.mlp.params()))
     assert np.abs(u_t[0].numpy().T - res["u"]).max() <= 1e-12 * np.abs(res["u"]).max()
+
+
+def test_dq_inputs_are_rotation_equivariant(eta0):
+    """Rotating the whole grid (and so the nominal frame) rotates rPB's u with it: the dq controller reads
+    only relative angles. The alpha-beta controller of the paper does not."""
+    from ocp.steady_state import rotate_currents
+
+    prof = phase_drop(400, 100, 300, 0.9, "phase_b")
+    angle = 2 * np.pi / 3
+    rot = torch.tensor([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    spread = {}
+    for inputs in ("alphabeta", "dq"):
+        cfg = Config(rpb=RenParams(init_std=0.3, inputs=inputs))
+        model = RpbModel(cfg, seed=2).double()
+        batch = make_batch(cfg, [prof], eta0)
+        d, dn = batch.d.clone(), batch.d_nom.clone()
+        d[:, 1:3], dn[:, 1:3] = torch.einsum("ij,tjb->tib", rot, d[:, 1:3]), torch.einsum("ij,tjb->tib", rot, dn[:, 1:3])
+        e0 = torch.from_numpy(rotate_currents(eta0, angle)).reshape(10, 1)
+        turned = type(batch)(d, dn, batch.sigma, e0)
+        with torch.no_grad():
+            u = rollout(model, batch, make_step(cfg), keep=True).u[:, 0]
+            u_rot = rollout(model, turned, make_step(cfg), keep=True).u[:, 0]
+        assert u.abs().max() > 0.05
+        spread[inputs] = float((u_rot - u @ rot.T).abs().max() / u.abs().max())
+    assert spread["dq"] < 1e-9 < 1e-2 < spread["alphabeta"]

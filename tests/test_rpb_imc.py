@@ -1,5 +1,7 @@
 """The IMC loop: window, zero action in nominal operation, decay after a fault (torch and CasADi)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -9,11 +11,12 @@ from ocp.backends import NUMPY
 from ocp.closed_loop import STATES, step
 from ocp.params import Config, RenParams
 from ocp.per_unit import E_F, state_scale
-from ocp.scenarios import balanced, disturbance, fault_set, phase_drop
+from ocp.scenarios import Profile, balanced, disturbance, fault_set, phase_drop
 from ocp.scenarios import test_profile as paper_profile
-from ocp.steady_state import operating_point
+from ocp.steady_state import initial_state, operating_point
 from rpb.export import run_rpb
-from rpb.imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, make_batch, make_step, rollout, window
+from rpb.imc import (MLP_INPUTS, REN_MEASURED, RpbModel, base_stage_loss, input_scale, make_batch, make_step, rollout,
+                     window)
 
 
 @pytest.fixture(scope="module")
@@ -42,11 +45,13 @@ def test_window_is_held_at_most_hold_max(cfg):
     assert np.flatnonzero(sig)[-1] <= 300 + 5
 
 
-def test_nominal_operation_rpb_is_exactly_inactive(active_cfg, eta0):
-    cfg = active_cfg
+@pytest.mark.parametrize("inputs, load", [("alphabeta", None), ("dq", 0.4)])
+def test_nominal_operation_rpb_is_exactly_inactive(active_cfg, inputs, load):
+    cfg = active_cfg.replace(rpb=dataclasses.replace(active_cfg.rpb, inputs=inputs))
     model = RpbModel(cfg, seed=0)
-    prof = balanced(400)
-    batch = make_batch(cfg, [prof], eta0)
+    prof = Profile(400, load=load)
+    eta0 = initial_state(cfg, prof)
+    batch = make_batch(cfg, [prof])
     with torch.no_grad():
         r = rollout(model, batch, make_step(cfg), keep=True)
     assert torch.all(r.u == 0)
@@ -139,3 +144,23 @@ def test_the_residual_of_e_f_is_exactly_zero(cfg):
     (plant, _), (model, _) = step(eta, u, d, cfg, NUMPY), step(eta, u, d_other, cfg, NUMPY)
     np.testing.assert_array_equal(plant[E_F], model[E_F])
     assert np.abs(plant[STATES.index("i_a")] - model[STATES.index("i_a")]).min() > 0  # d does reach the rest
+
+
+def test_worse_term_is_zero_for_the_base_controller_and_counts_only_the_excess(active_cfg):
+    """``train.worse_weight``: relu(l_t - l_t^base); the base controller itself (u = 0) scores 0."""
+    cfg = active_cfg.replace(train=dataclasses.replace(active_cfg.train, worse_weight=2.0))
+    profs = [phase_drop(300, 50, 250, 1.0, "phase_b", load=0.6), phase_drop(300, 60, 200, 0.5)]
+    batch = make_batch(cfg, profs)
+    assert batch.base_loss.shape == (300, 1, 2)
+    assert torch.equal(batch.base_loss[..., 0], torch.from_numpy(
+        base_stage_loss(cfg, profs[:1], batch.eta0[:, :1].numpy())[..., 0]))
+    idle = RpbModel(cfg, seed=0)
+    with torch.no_grad():
+        idle.mlp.weights[-1].zero_()
+        idle.mlp.biases[-1].zero_()  # M_inf = tanh(0) = 0, so u = 0: the base controller
+        r0 = rollout(idle, batch, make_step(cfg))
+        r1 = rollout(RpbModel(cfg, seed=0), batch, make_step(cfg))
+    # zero to the rounding of the torch path against the CasADi base run (1e-11 relative)
+    assert r0.loss_terms.shape == (4,) and 0.0 <= float(r0.loss_terms[3]) < 1e-10 * float(batch.base_loss.mean())
+    assert float(r0.loss_terms[:3].sum()) == pytest.approx(float(batch.base_loss.mean()), rel=1e-9)
+    assert float(r1.loss_terms[3]) > 0.0  # an untrained controller is worse somewhere

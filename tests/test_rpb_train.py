@@ -41,8 +41,8 @@ def test_nan_loss_stops_naming_the_epoch(tiny, tmp_path, monkeypatch):
     real = train_mod.rollout
     calls = {"n": 0}
 
-    def poisoned(model, batch, step, unroll=1, keep=False):
-        res = real(model, batch, step, unroll, keep)
+    def poisoned(model, batch, step, unroll=1, keep=False, n_total=None):
+        res = real(model, batch, step, unroll, keep, n_total)
         calls["n"] += 1
         if torch.is_grad_enabled() and calls["n"] > 3:  # epoch 2, second mini-batch
             return Rollout(res.loss_terms * float("nan"))
@@ -163,3 +163,22 @@ def test_run_killed_before_its_first_checkpoint_says_how_to_restart(tmp_path, ca
 
 def test_the_training_state_is_saved_every_epoch_by_default():
     assert Config().train.checkpoint_every == 1
+
+
+def test_two_processes_take_the_one_process_steps_and_resume_without_loss(tiny, tmp_path):
+    """``nproc = 2``: each process simulates half of every mini-batch, the gradients are summed (gloo);
+    the weights after each epoch equal the one-process run's to float32 rounding, and a resumed two-process
+    run is the uninterrupted one bit for bit."""
+    one = train_mod.train(tiny, tmp_path / "one", compile=False, progress=False)
+    two = train_mod.train(tiny, tmp_path / "two", compile=False, progress=False, nproc=2)
+    a, b = load_file(str(tmp_path / "one" / "last.safetensors")), load_file(str(tmp_path / "two" / "last.safetensors"))
+    for k in a:
+        if k.startswith("model."):
+            assert torch.allclose(a[k], b[k], rtol=1e-4, atol=1e-6), k
+    for h1, h2 in zip(one.history, two.history):
+        assert h1["val"] == pytest.approx(h2["val"], rel=1e-4)
+    train_mod.train(tiny, tmp_path / "cut", epochs=2, compile=False, progress=False, nproc=2)
+    resumed = train_mod.train(tiny, tmp_path / "cut", resume=True, compile=False, progress=False, nproc=2)
+    assert resumed.history == two.history
+    c = load_file(str(tmp_path / "cut" / "last.safetensors"))
+    assert all(torch.equal(b[k], c[k]) for k in b)

@@ -1,0 +1,130 @@
+""""Never worse than the base controller": the worst case, per family, of (plug-in minus base).
+
+A plug-in sold as safe must not make the drive worse than the controller it
+plugs into, on any scenario. For every scenario that both the base controller
+and a plug-in ran, each metric of :data:`METRICS` gives a difference signed so
+that a positive value is worse (the base's ``v_dc`` minimum minus the
+plug-in's; the plug-in's value minus the base's for the others). The worst case
+over a family is the largest difference and the scenario where it occurs; the
+plug-in was worse there when it exceeds the metric's tolerance
+(:data:`METRICS`: below it the difference is rounding or a single step of
+the 250 us grid that rounds both ways).
+
+The plug-ins are the registered controllers whose runner lives in ``rpb``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from . import controllers as registry
+
+__all__ = ["METRICS", "Worst", "plug_ins", "worst_cases", "summary", "table"]
+
+#: (metric, sign: +1 where higher is worse, -1 where lower is worse, column header, unit scale, tolerance)
+METRICS: tuple[tuple[str, int, str, float, float], ...] = (
+    ("v_dc_min", -1, "v_dc min [V]", 1.0, 0.1),
+    ("time_outside_band", +1, "outside band [ms]", 1e3, 1e-9),
+    ("i_g_max", +1, "max abs(i_g) [A]", 1.0, 0.1),
+    ("time_above_i_max", +1, "above i_max [ms]", 1e3, 1e-9),
+    ("cost", +1, "cost", 1.0, 1e-9),
+)
+
+
+@dataclass(frozen=True)
+class Worst:
+    """The worst difference of one metric over a family: ``value`` (positive: worse, in SI units),
+    the ``scenario`` where it occurs, the base's value there and whether it counts as worse."""
+
+    value: float
+    scenario: str
+    base: float
+    worse: bool
+
+
+def plug_ins(records: list[dict[str, Any]] | None = None) -> list[str]:
+    """Registered rPB controllers (runner in ``rpb``), in registry order; those in ``records`` if given."""
+    names = [c.name for c in registry.REGISTRY.values() if c.runner.startswith("rpb.")]
+    if records is None:
+        return names
+    ran = {r["controller"] for r in records}
+    return [n for n in names if n in ran]
+
+
+def _pairs(records: list[dict[str, Any]], controller: str) -> dict[str, list[tuple[str, dict, dict]]]:
+    """``family -> [(scenario, plug-in metrics, base metrics)]`` over the scenarios both ran without error."""
+    base = registry.reference().name
+    by = {(r["controller"], r["scenario"]): r for r in records if r.get("metrics")}
+    out: dict[str, list[tuple[str, dict, dict]]] = {}
+    for (c, sc), rec in by.items():
+        if c == controller and (base, sc) in by:
+            out.setdefault(rec["family"], []).append((sc, rec["metrics"], by[(base, sc)]["metrics"]))
+    return out
+
+
+def worst_cases(records: list[dict[str, Any]], controller: str) -> dict[str, tuple[int, dict[str, Worst]]]:
+    """``family -> (scenarios compared, metric -> Worst)`` for one plug-in, families in record order."""
+    order = list(dict.fromkeys(r["family"] for r in records))
+    pairs = _pairs(records, controller)
+    out = {}
+    for fam in sorted(pairs, key=order.index):
+        worst = {}
+        for key, sign, _, _, tol in METRICS:
+            diffs = [(sign * (m.get(key, math.nan) - b.get(key, math.nan)), sc, b.get(key, math.nan))
+                     for sc, m, b in pairs[fam]]
+            diffs = [d for d in diffs if math.isfinite(d[0])]
+            if diffs:
+                v, sc, bv = max(diffs)
+                worst[key] = Worst(v, sc, bv, v > tol)
+        out[fam] = (len(pairs[fam]), worst)
+    return out
+
+
+def summary(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per plug-in: ``n`` scenarios compared, ``worse_on`` the scenarios where some metric is worse,
+    ``worst`` the worst case per metric over all families (``Worst``)."""
+    out = {}
+    for c in plug_ins(records):
+        pairs = [p for ps in _pairs(records, c).values() for p in ps]
+        worse_on: set[str] = set()
+        worst: dict[str, Worst] = {}
+        for key, sign, _, _, tol in METRICS:
+            for sc, m, b in pairs:
+                d = sign * (m.get(key, math.nan) - b.get(key, math.nan))
+                if not math.isfinite(d):
+                    continue
+                if d > tol:
+                    worse_on.add(sc)
+                if key not in worst or d > worst[key].value:
+                    worst[key] = Worst(d, sc, b.get(key, math.nan), d > tol)
+        out[c] = {"n": len(pairs), "worse_on": sorted(worse_on), "worst": worst}
+    return out
+
+
+def _cell(w: Worst | None, scale: float, relative: bool = False) -> str:
+    if w is None:
+        return "-"
+    text = f"{w.value * scale:+.4g}"
+    if relative and w.base:
+        text += f" ({100 * w.value / w.base:+.2f} %)"
+    return f"**{text}** {w.scenario}" if w.worse else f"{text} {w.scenario}"
+
+
+def table(records: list[dict[str, Any]]) -> str:
+    """The markdown table: one row per family and plug-in, the worst (plug-in minus base) per metric."""
+    header = ["family", "controller", "n", *[h for _, _, h, _, _ in METRICS], "worse on"]
+    rows = []
+    for c in plug_ins(records):
+        for fam, (n, worst) in worst_cases(records, c).items():
+            pairs = _pairs(records, c)[fam]
+            worse = sum(any(sign * (m.get(k, math.nan) - b.get(k, math.nan)) > tol for k, sign, _, _, tol in METRICS)
+                        for _, m, b in pairs)
+            rows.append([fam, c, n, *[_cell(worst.get(k), s, relative=k == "i_g_max") for k, _, _, s, _ in METRICS],
+                         f"{worse} of {n}"])
+    if not rows:
+        return "No rPB controller ran beside the base controller in this run."
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(str(x) for x in row) + " |" for row in rows]
+    return "\n".join(lines)
