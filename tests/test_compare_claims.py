@@ -7,6 +7,7 @@ import dataclasses
 import pytest
 
 from compare.claims import CLAIMS, Evidence, check
+from compare.never_worse import Worst
 from ocp.params import Config
 from ocp import scenarios
 
@@ -35,7 +36,12 @@ def holding() -> Evidence:
                   "rpb_v_dc_min": 4851.0, "path": "generated C"},
         gap={"scenario": "test", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
         bounds={"n": 118, "resolved": ["test_first"], "beaten": [], "failed": []},
+        never_worse={"rpb": {"n": 167, "worse_on": [], "worst": {"v_dc_min": Worst(-1.0, "test", 4708.0, False)}}},
     )
+
+
+#: a plug-in worse than the base controller on one scenario
+WORSE = {"n": 167, "worse_on": ["phase_a_1.00_s0"], "worst": {"v_dc_min": Worst(12.0, "phase_a_1.00_s0", 4700.0, True)}}
 
 
 #: (words of the claim, evidence field, key or tuple index, value that breaks it)
@@ -62,6 +68,7 @@ FLIPS = [
     ("closes less of the gap", "gap", "v_dc_min", {"pi-tuned": 0.7, "rpb": 0.6}),
     ("closes less of the gap", "gap", "cost", {"pi-tuned": 0.95, "rpb": 0.9}),
     ("at or below every controller", "bounds", "beaten", [("heldout_003", "rpb", 1e-6, 2e-6)]),
+    ("never makes the drive worse", "never_worse", "rpb", WORSE),
 ]
 
 
@@ -93,7 +100,7 @@ def test_a_claim_flips_with_its_input_and_only_it(words: str, field: str, key: s
 
 
 @pytest.mark.parametrize("field", ["rpb_full", "base_f1", "between", "spectrum_rpb", "onset_mg", "realtime",
-                                   "gap"])
+                                   "gap", "never_worse"])
 def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
     claims = check(dataclasses.replace(holding(), **{field: None}))
     for c, d in zip(claims, CLAIMS):
