@@ -11,7 +11,7 @@ import rpb.train
 from afe.cli import main
 
 COMMANDS = {
-    "simulate": (["simulate", "--profile", "balanced", "--steps", "10"], afe.cmd_simulate, "operating_point"),
+    "simulate": (["simulate", "--profile", "balanced", "--steps", "10"], afe.cmd_simulate, "initial_state"),
     "bounds": (["bounds", "--profile", "balanced", "--steps", "10", "--workers", "1"], afe.cmd_bounds,
                "bound_profiles"),
     "compare": (["compare", "--controllers", "base", "--scenarios", "heldout:0", "--workers", "1"],
