@@ -66,7 +66,7 @@ def bound_key(cfg: Config, profile: Profile) -> str:
     """Cache key (16 hex digits) of the bound of ``profile`` under ``cfg``."""
     data = {"formulation": FORMULATION, "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
             "profile": {k: v for k, v in _profile_dict(profile).items() if k != "name"}}
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps(data, sort_keys=True, allow_nan=False).encode()).hexdigest()[:16]
 
 
 def fault_windows(cfg: Config, profile: Profile) -> list[tuple[int, int]]:

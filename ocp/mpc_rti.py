@@ -110,15 +110,19 @@ NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs", "hpipm")  # hpipm: its gener
 _LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": ()}
 
 
-@lru_cache(maxsize=8)
-def _stage(cfg: Config) -> ca.Function:
-    """SX ``stage(z, u, d) -> (z_next, A, B, m, Jm_z, Jm_u)`` in per-unit states; ``m = |m_b + u| / m_max``."""
+def _per_unit_step(cfg: Config) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Symbols ``z, u, d``, the per-unit next state ``z_next`` and ``m = |m_b + u| / m_max`` of one step."""
     sc = state_scale(cfg)
     z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
     eta = z * ca.DM(sc)
     nxt, sig = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
-    zn = ca.vertcat(*nxt) / ca.DM(sc)
-    m = sig[_K_MRAW] / cfg.drive.m_max
+    return z, u, d, ca.vertcat(*nxt) / ca.DM(sc), sig[_K_MRAW] / cfg.drive.m_max
+
+
+@lru_cache(maxsize=8)
+def _stage(cfg: Config) -> ca.Function:
+    """SX ``stage(z, u, d) -> (z_next, A, B, m, Jm_z, Jm_u)`` in per-unit states; ``m = |m_b + u| / m_max``."""
+    z, u, d, zn, m = _per_unit_step(cfg)
     return ca.Function("rti_stage", [z, u, d],
                        [zn, ca.jacobian(zn, z), ca.jacobian(zn, u), m, ca.jacobian(m, z), ca.jacobian(m, u)])
 
@@ -126,11 +130,8 @@ def _stage(cfg: Config) -> ca.Function:
 @lru_cache(maxsize=8)
 def _next(cfg: Config) -> ca.Function:
     """SX ``next(z, u, d) -> z_next`` in per-unit states (the first output of :func:`_stage` alone)."""
-    sc = state_scale(cfg)
-    z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
-    eta = z * ca.DM(sc)
-    nxt, _ = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
-    return ca.Function("rti_next", [z, u, d], [ca.vertcat(*nxt) / ca.DM(sc)])
+    z, u, d, zn, _ = _per_unit_step(cfg)
+    return ca.Function("rti_next", [z, u, d], [zn])
 
 
 @lru_cache(maxsize=8)

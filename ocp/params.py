@@ -524,7 +524,7 @@ def _toml_value(v: Any) -> str:
         return "true" if v else "false"
     if isinstance(v, (int, float)):
         return repr(v)
-    return json.dumps(v)
+    return json.dumps(v, allow_nan=False)
 
 
 def dumps_config(cfg: Config, sections: list[str] | None = None) -> str:
@@ -551,4 +551,4 @@ def save_config(cfg: Config, path: str | Path, sections: list[str] | None = None
 def config_hash(cfg: Config, sections: tuple[str, ...] = ("drive", "controller", "loss")) -> str:
     """A short stable hash of some sections (the model a result depends on)."""
     data = {k: v for k, v in cfg.to_dict().items() if k in sections}
-    return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
+    return hashlib.sha256(json.dumps(data, sort_keys=True, allow_nan=False).encode()).hexdigest()[:16]
