@@ -164,7 +164,7 @@ register(Controller("base", "compare.controllers:run_base", "base (PI cascade)",
                     role="reference"))
 register(Controller("rpb", "rpb.export:run_rpb", "rPB", (("color", "tab:orange"),), options=("checkpoint",),
                     depends=("ocp", "rpb"), needs=("rpb/checkpoints/paper.safetensors",)))
-register(Controller("rpb-robust", "rpb.export:run_rpb_robust", "rPB robust", (("color", "tab:purple"),),
+register(Controller("rpb-robust", "rpb.export:run_rpb_robust", "rPB robust", (("color", "tab:orange"), ("ls", ":")),
                     options=("checkpoint",), depends=("ocp", "rpb"), needs=("rpb/checkpoints/robust.safetensors",)))
 register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True))
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),

@@ -84,6 +84,17 @@ def test_the_run_key_follows_the_registry(tmp_path: Path, monkeypatch: pytest.Mo
     assert run_key(cfg, {"zero": {"k": "1"}}) != edited
 
 
+def test_every_registered_controller_has_its_own_line_style() -> None:
+    """Two controllers drawn alike could not be told apart in the report's figures."""
+    looks = {}
+    for c in registry.REGISTRY.values():
+        style = c.plot_style
+        look = (style.get("color"), style.get("ls", "-"))
+        assert look not in looks, f"{c.name} is drawn like {looks.get(look)}: {look}"
+        looks[look] = c.name
+    assert len({c.label for c in registry.REGISTRY.values()}) == len(registry.REGISTRY)
+
+
 def test_registry_errors_name_what_is_allowed(monkeypatch: pytest.MonkeyPatch) -> None:
     with pytest.raises(ValueError, match="unknown controller 'nope'; valid: base, rpb"):
         registry.get("nope")
