@@ -15,7 +15,6 @@ load; :func:`initial_state` the one a profile starts in.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from functools import lru_cache
@@ -24,6 +23,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from . import jsonio
 from .atomic import atomic_write
 from .closed_loop import DivergedError, check_envelope, closed_loop_function, simulate
 from .frames import rotate_currents
@@ -120,7 +120,7 @@ def _operating_point(cfg: Config) -> tuple[float, ...]:
             return tuple(float(v) for v in eta)
         damaged(path, "eta is not 10 finite numbers")
     eta = _solve(cfg)
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps({"eta": eta.tolist()})))
+    atomic_write(path, lambda tmp: tmp.write_text(jsonio.dumps({"eta": eta})))
     return tuple(eta.tolist())
 
 
