@@ -165,6 +165,7 @@ def test_resume_solves_only_missing(cfg, tmp_path, monkeypatch):
     assert [r["name"] for r in recs] == [p.name for p in profiles]
 
 
+@pytest.mark.slow  # the largest test of the default run; test_full_test_profile_bound (slow) checks the same
 def test_replay_tracks_nlp_long_after_the_fault(cfg, tmp_path):
     # one plant-only window over this horizon drifts by 1000 V after the fault cleared; chained windows
     # solved from the replay's state keep the replay on the NLP's trajectory
