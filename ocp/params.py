@@ -349,6 +349,9 @@ class TrainParams(_Section):
     worse_weight: float = _f(0.0, "nonneg", "weight of the training term relu(l_t - l_t^base): the stage loss by "
                              "which rPB is worse than the base controller alone at step t (0: no such term, the "
                              "paper; rpb.imc.make_step)")
+    never_weight: float = _f(0.0, "nonneg", "weight of the never-worse barrier: relu of v_dc below the lowest v_dc "
+                             "of the cascade alone on that profile (per unit of v_ref) and of |i_g| above its highest "
+                             "(per unit of i_max), squared, at every step (0: no such term; rpb.imc.make_step)")
 
     def _check(self) -> None:
         if self.lr_schedule not in ("constant", "cosine"):

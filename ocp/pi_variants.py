@@ -11,7 +11,7 @@ with the controller section replaced, on the plant as well as in the model
 
 A run starts from the operating point of its own gains: the drive's states are
 those of ``eta0`` (same v_dc, speed and current), the controller's integrators
-hold what these gains need there. ``step_time`` is the time of one call of the
+hold what these gains need there, at the profile's load (``profile.load``). ``step_time`` is the time of one call of the
 cascade alone (:func:`cascade_function`, CasADi SX virtual machine, call overhead
 included) at each step of the trajectory, as rPB's runner times its controller.
 """
@@ -32,7 +32,7 @@ from .closed_loop import simulate
 from .params import Config, ControllerParams, load_config
 from .pi_cascade import pi_cascade
 from .scenarios import Profile, disturbance
-from .steady_state import operating_point
+from .steady_state import initial_state
 
 __all__ = ["TUNED", "TUNED_FF", "gains_file", "cascade_function", "step_times", "run_with", "run_pi_tuned",
            "run_pi_ff", "run_pi_tuned_ff"]
@@ -72,13 +72,14 @@ def step_times(cfg: Config, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 def run_with(controller: ControllerParams, cfg: Config, profile: Profile, *, plant_cfg: Config | None = None
              ) -> dict[str, np.ndarray]:
-    """The closed loop of ``controller`` on the plant ``plant_cfg`` (default ``cfg``), from its operating point.
+    """The closed loop of ``controller`` on the plant ``plant_cfg`` (default ``cfg``), from its operating point
+    at the profile's load.
 
     Returns the dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,), s.
     """
     plant = (plant_cfg or cfg).replace(controller=controller)
     d = disturbance(profile, plant.drive)
-    traj = simulate(plant, operating_point(plant), d)
+    traj = simulate(plant, initial_state(plant, profile), d)
     traj["step_time"] = step_times(plant, traj["eta"], d)
     return traj
 

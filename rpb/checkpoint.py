@@ -156,15 +156,18 @@ def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_
 def load_controller(path: str | Path, cfg: Config) -> tuple[RpbModel, Config]:
     """A checkpoint's model with the controller configuration it was trained with.
 
-    The drive and the base controller must be those of ``cfg``; the ``rpb``
-    section (dimensions, REN kind, input frame) is the checkpoint's own, so that
-    controllers of different architectures run in one suite. Returns the model
-    (float64) and ``cfg`` with that ``rpb`` section.
+    The drive must be that of ``cfg``; the ``rpb`` section (dimensions, REN
+    kind, input frame) and the ``controller`` section (the PI cascade the
+    plug-in was trained on, e.g. the fault-tuned gains) are the checkpoint's
+    own, so that controllers of different architectures, on different
+    cascades, run in one suite. Returns the model (float64) and ``cfg`` with
+    those two sections.
     """
     _, meta = _read(Path(path))
     try:
-        stored = json.loads(meta["config"]).get("rpb", {})
+        stored = json.loads(meta["config"])
     except (KeyError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} has corrupt metadata: {exc}") from None
-    own = cfg.replace(rpb=Config.from_dict({"rpb": stored}).rpb)
+    own_sections = Config.from_dict({k: stored.get(k, {}) for k in ("rpb", "controller")})
+    own = cfg.replace(rpb=own_sections.rpb, controller=own_sections.controller)
     return load_model(path, own, ("drive", "controller", "rpb")), own

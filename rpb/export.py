@@ -32,6 +32,7 @@ from ocp import codegen
 from ocp.closed_loop import closed_loop_function, signals_function
 from ocp.params import Config
 from ocp.scenarios import Profile, disturbance
+from ocp.steady_state import initial_state
 
 from .checkpoint import load_controller, load_model
 from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, state_base, window
@@ -235,7 +236,15 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
 
 def run_rpb_robust(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
                    checkpoint: str | Path | None = None, **_: Any) -> dict[str, np.ndarray]:
-    """:func:`run_rpb` with the robust controller (:data:`ROBUST`, or ``checkpoint``), in the ``rpb``
-    configuration it was trained with (:func:`rpb.checkpoint.load_controller`)."""
+    """:func:`run_rpb` with the robust controller (:data:`ROBUST`, or ``checkpoint``), in the ``rpb`` and
+    ``controller`` configuration it was trained with (:func:`rpb.checkpoint.load_controller`).
+
+    On a cascade of its own (gains other than ``cfg``'s) the drive runs that
+    cascade, on ``plant_cfg``'s drive, and starts from that cascade's operating
+    point at the profile's load (``eta0`` gives way to it).
+    """
     model, own = load_controller(checkpoint if checkpoint is not None else ROBUST, cfg)
-    return run_rpb(own, profile, eta0, plant_cfg=plant_cfg or cfg, model=model)
+    plant = (plant_cfg or cfg).replace(controller=own.controller)
+    if own.controller != cfg.controller:
+        eta0 = initial_state(plant, profile)
+    return run_rpb(own, profile, eta0, plant_cfg=plant, model=model)

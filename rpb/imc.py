@@ -55,7 +55,8 @@ from ocp.steady_state import initial_state
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "base_stage_loss", "make_batch", "make_step", "n_terms",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "compares_to_base", "base_reference",
+           "make_batch", "make_step", "n_terms",
            "Rollout", "rollout"]
 
 N_REN_IN = 15
@@ -152,36 +153,46 @@ class Batch:
     d_nom: Tensor
     sigma: Tensor
     eta0: Tensor
-    base_loss: Tensor | None = None
+    reference: Tensor | None = None
 
     def to(self, dtype: torch.dtype) -> "Batch":
-        bl = None if self.base_loss is None else self.base_loss.to(dtype)
-        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype), bl)
+        ref = None if self.reference is None else self.reference.to(dtype)
+        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype), ref)
 
     def select(self, idx: Tensor | slice) -> "Batch":
         """The samples ``idx`` (the last axis)."""
-        bl = None if self.base_loss is None else self.base_loss[..., idx]
-        return Batch(self.d[..., idx], self.d_nom[..., idx], self.sigma[..., idx], self.eta0[..., idx], bl)
+        ref = None if self.reference is None else self.reference[..., idx]
+        return Batch(self.d[..., idx], self.d_nom[..., idx], self.sigma[..., idx], self.eta0[..., idx], ref)
 
 
-def base_stage_loss(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> np.ndarray:
-    """(T, 1, B) stage loss ``l_t`` of the base controller alone (u = 0) at steps 1..T of each profile.
+def compares_to_base(cfg: Config) -> bool:
+    """Whether training compares rPB with its cascade alone (``train.worse_weight`` or ``train.never_weight``)."""
+    return cfg.train.worse_weight > 0 or cfg.train.never_weight > 0
 
-    ``eta0`` (10, B): each sample's initial state. The reference of ``train.worse_weight``.
+
+def base_reference(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> np.ndarray:
+    """(T, 3, B) what the cascade alone (u = 0) does on each profile: rows ``l_t`` (its stage loss at
+    steps 1..T), its lowest ``v_dc`` (V) and its highest ``|i_g|`` (A) over the profile (the same at every t).
+
+    ``eta0`` (10, B): each sample's initial state. The reference of ``train.worse_weight`` and
+    ``train.never_weight``.
     """
     out = []
     for k, pr in enumerate(profiles):
         eta = simulate(cfg, eta0[:, k], disturbance(pr, cfg.drive), with_signals=False)["eta"][1:]
-        out.append(stage_loss(eta[:, 1], np.hypot(eta[:, 2], eta[:, 3]), cfg, NUMPY))
-    return np.stack(out, axis=1)[:, None, :]
+        i_norm = np.hypot(eta[:, 2], eta[:, 3])
+        ones = np.ones_like(i_norm)
+        out.append(np.stack([stage_loss(eta[:, 1], i_norm, cfg, NUMPY), eta[:, 1].min() * ones,
+                             i_norm.max() * ones], axis=1))
+    return np.stack(out, axis=2)
 
 
 def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray | None = None) -> Batch:
     """Stack the profiles (same horizon) of a batch. float64.
 
     Every sample starts at ``eta0`` (10,), or, by default, in the steady state of its own load
-    (:func:`ocp.steady_state.initial_state`). With ``train.worse_weight > 0`` the batch carries the
-    base controller's stage loss (:func:`base_stage_loss`).
+    (:func:`ocp.steady_state.initial_state`). When training compares with the cascade alone
+    (:func:`compares_to_base`) the batch carries what it does (:func:`base_reference`).
     """
     p = cfg.drive
     d = np.stack([disturbance(pr, p) for pr in profiles], axis=2)
@@ -192,8 +203,8 @@ def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray | None = N
     else:
         eta = np.repeat(np.asarray(eta0, dtype=float).reshape(10, 1), len(profiles), axis=1)
     arrays = [d, d_nom, sigma, eta]
-    if cfg.train.worse_weight > 0:
-        arrays.append(base_stage_loss(cfg, profiles, eta))
+    if compares_to_base(cfg):
+        arrays.append(base_reference(cfg, profiles, eta))
     return Batch(*(torch.from_numpy(np.ascontiguousarray(a)) for a in arrays))
 
 
@@ -203,11 +214,13 @@ StepFn = Callable[..., tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]
 def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.float64, unroll: int = 1) -> StepFn:
     """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
 
-    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers[, lb]) ->
+    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers[, ref]) ->
     (eta_next, hat_next, x_next, u (unroll, 2, B; detached), loss_terms (n_terms(cfg),) summed over the batch
     and the steps)`` with ``d``, ``dn`` (unroll, 3, B) and ``sig`` (unroll, 1, B) the disturbances of those
-    steps; with ``train.worse_weight > 0`` also ``lb`` (unroll, 1, B), the base controller's stage loss,
-    and a fourth term ``worse_weight * relu(l_t - lb_t)``.
+    steps; when training compares with the cascade alone (:func:`compares_to_base`) also ``ref``
+    (unroll, 3, B) of :func:`base_reference` and a fourth term, the sum of ``worse_weight * relu(l_t - l_t^base)``
+    and the never-worse barrier ``never_weight * (relu((v_low - v_dc) / v_ref)^2 + relu((|i_g| - i_high) / i_max)^2)``
+    with ``v_low``, ``i_high`` the cascade's extremes on that profile.
 
     With ``compile`` the whole step, the equilibrium layer's forward and
     backward recursions included, is ``torch.compile``-d into fused kernels
@@ -221,10 +234,11 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     s_scale = torch.tensor(input_scale(cfg, REN_MEASURED), **col)[:, None]
     m_scale = torch.tensor(input_scale(cfg, MLP_INPUTS), **col)[:, None]
     dq, V_g = cfg.rpb.inputs == "dq", cfg.drive.V_g
-    worse = cfg.train.worse_weight
+    worse, never = cfg.train.worse_weight, cfg.train.never_weight
+    v_ref, i_max = cfg.drive.v_ref, cfg.drive.i_max
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
-            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], lb_t: Tensor | None = None):
+            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], ref_t: Tensor | None = None):
         if dq:
             # cos and sin of the nominal grid's angle (|v_g_nominal| = V_g); the order of REN_MEASURED
             # and MLP_INPUTS with each alpha-beta pair in that frame
@@ -250,9 +264,13 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         rows = torch_rows(torch.cat([eta, eta], 1).unbind(0), torch.cat([u, u], 1).unbind(0),
                           torch.cat([d_t, dn_t], 1).unbind(0), cfg)
         eta_next, hat_next = torch.stack(rows).chunk(2, dim=1)
-        terms = stage_terms(eta_next[1], norm2(TORCH, eta_next[2], eta_next[3]), cfg, TORCH)
-        if lb_t is not None:
-            terms = (*terms, worse * torch.relu(terms[0] + terms[1] + terms[2] - lb_t[0]))
+        i_norm = norm2(TORCH, eta_next[2], eta_next[3])
+        terms = stage_terms(eta_next[1], i_norm, cfg, TORCH)
+        if ref_t is not None:
+            below = torch.relu((ref_t[1] - eta_next[1]) / v_ref)
+            above = torch.relu((i_norm - ref_t[2]) / i_max)
+            terms = (*terms, worse * torch.relu(terms[0] + terms[1] + terms[2] - ref_t[0])
+                     + never * (below * below + above * above))
         return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
 
     def step(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
@@ -267,22 +285,22 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         return eta, hat, x, torch.stack(us).detach(), total
 
     def step_worse(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
-                   ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], lb: Tensor):
+                   ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], ref: Tensor):
         us, total = [], 0.0
         for k in range(unroll):
-            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, lb[k])
+            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, ref[k])
             us.append(u)
             total = total + terms
         return eta, hat, x, torch.stack(us).detach(), total
 
-    chosen = step_worse if worse > 0 else step
+    chosen = step_worse if compares_to_base(cfg) else step
     return _compiled(chosen) if compile else chosen
 
 
 def n_terms(cfg: Config) -> int:
-    """Loss terms of a training rollout: nominal, v_dc barrier, |i_g| barrier (and ``worse`` with
-    ``train.worse_weight > 0``)."""
-    return 4 if cfg.train.worse_weight > 0 else 3
+    """Loss terms of a training rollout: nominal, v_dc barrier, |i_g| barrier (and ``worse`` when training
+    compares with the cascade alone, :func:`compares_to_base`)."""
+    return 4 if compares_to_base(cfg) else 3
 
 
 def _compiled(step: StepFn) -> StepFn:
@@ -351,8 +369,8 @@ def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: 
         # inputs that require grad from the first call on: a compiled step then sees one
         # kind of input at every call and compiles one graph, not two (the extra grads are tiny)
         eta, hat, x = (v.clone().requires_grad_() for v in (eta, hat, x))
-    total = eta.new_zeros(3 if batch.base_loss is None else 4)
-    extra = () if batch.base_loss is None else (batch.base_loss,)
+    total = eta.new_zeros(3 if batch.reference is None else 4)
+    extra = () if batch.reference is None else (batch.reference,)
     etas, us = [eta], []
     gc_was_enabled = gc.isenabled()
     gc.disable()

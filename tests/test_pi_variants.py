@@ -30,6 +30,18 @@ def test_pi_ff_is_the_cascade_with_the_feedforward(cfg, eta0):
     assert not np.array_equal(traj["eta"], simulate(cfg, eta0, disturbance(FAULT, cfg.drive))["eta"])
 
 
+@pytest.mark.parametrize("runner", [run_pi_ff, run_pi_tuned, run_pi_tuned_ff], ids=["pi-ff", "pi-tuned", "pi-tuned-ff"])
+def test_a_partial_load_run_starts_settled_at_that_load(cfg, runner):
+    """Before the fault of a 30 %-load profile the drive sits in that load's steady state (a start from the
+    full-load state would swing the current and v_dc before anything happens)."""
+    prof = phase_drop(400, 300, 380, 1.0, load=0.3)
+    eta = runner(cfg, prof, None)["eta"][:300]
+    i_g = np.hypot(eta[:, 2], eta[:, 3])
+    assert np.ptp(eta[:, 1]) < 0.1 and np.ptp(i_g) < 0.01 * i_g.mean()
+    full = np.hypot(*operating_point(cfg)[2:4])
+    assert i_g.mean() == pytest.approx(0.3 * full, rel=0.1)  # the load's current, not the full load's
+
+
 @pytest.mark.parametrize("path", [TUNED, TUNED_FF], ids=["pi-tuned", "pi-tuned-ff"])
 def test_shipped_gains_accepted_and_start_settled(cfg, path):
     assert main(["tune", "--check", str(path)]) == 0

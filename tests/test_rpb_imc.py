@@ -15,7 +15,7 @@ from ocp.scenarios import Profile, balanced, disturbance, fault_set, phase_drop
 from ocp.scenarios import test_profile as paper_profile
 from ocp.steady_state import initial_state, operating_point
 from rpb.export import run_rpb
-from rpb.imc import (MLP_INPUTS, REN_MEASURED, RpbModel, base_stage_loss, input_scale, make_batch, make_step, rollout,
+from rpb.imc import (MLP_INPUTS, REN_MEASURED, RpbModel, base_reference, input_scale, make_batch, make_step, rollout,
                      window)
 
 
@@ -151,9 +151,10 @@ def test_worse_term_is_zero_for_the_base_controller_and_counts_only_the_excess(a
     cfg = active_cfg.replace(train=dataclasses.replace(active_cfg.train, worse_weight=2.0))
     profs = [phase_drop(300, 50, 250, 1.0, "phase_b", load=0.6), phase_drop(300, 60, 200, 0.5)]
     batch = make_batch(cfg, profs)
-    assert batch.base_loss.shape == (300, 1, 2)
-    assert torch.equal(batch.base_loss[..., 0], torch.from_numpy(
-        base_stage_loss(cfg, profs[:1], batch.eta0[:, :1].numpy())[..., 0]))
+    assert batch.reference.shape == (300, 3, 2)
+    assert torch.equal(batch.reference[..., :1], torch.from_numpy(
+        base_reference(cfg, profs[:1], batch.eta0[:, :1].numpy())))
+    base_loss = batch.reference[:, 0]
     idle = RpbModel(cfg, seed=0)
     with torch.no_grad():
         idle.mlp.weights[-1].zero_()
@@ -161,6 +162,30 @@ def test_worse_term_is_zero_for_the_base_controller_and_counts_only_the_excess(a
         r0 = rollout(idle, batch, make_step(cfg))
         r1 = rollout(RpbModel(cfg, seed=0), batch, make_step(cfg))
     # zero to the rounding of the torch path against the CasADi base run (1e-11 relative)
-    assert r0.loss_terms.shape == (4,) and 0.0 <= float(r0.loss_terms[3]) < 1e-10 * float(batch.base_loss.mean())
-    assert float(r0.loss_terms[:3].sum()) == pytest.approx(float(batch.base_loss.mean()), rel=1e-9)
+    assert r0.loss_terms.shape == (4,) and 0.0 <= float(r0.loss_terms[3]) < 1e-10 * float(base_loss.mean())
+    assert float(r0.loss_terms[:3].sum()) == pytest.approx(float(base_loss.mean()), rel=1e-9)
     assert float(r1.loss_terms[3]) > 0.0  # an untrained controller is worse somewhere
+
+
+def test_never_worse_barrier_is_the_excess_over_the_cascades_extremes(active_cfg):
+    """``train.never_weight``: v_dc below the cascade's lowest and |i_g| above its highest, squared per unit;
+    zero for the cascade itself, and on an untrained rPB equal to the barrier recomputed from its trajectory."""
+    cfg = active_cfg.replace(train=dataclasses.replace(active_cfg.train, never_weight=3.0))
+    profs = [phase_drop(300, 50, 250, 1.0, "phase_a", load=0.4), phase_drop(300, 60, 200, 0.6)]
+    batch = make_batch(cfg, profs)
+    ref = batch.reference
+    assert torch.all(ref[:, 1] == ref[0, 1]) and torch.all(ref[:, 2] == ref[0, 2])  # extremes, not stages
+    idle = RpbModel(cfg, seed=0)
+    with torch.no_grad():
+        idle.mlp.weights[-1].zero_()
+        idle.mlp.biases[-1].zero_()
+        r0 = rollout(idle, batch, make_step(cfg))
+        r1 = rollout(RpbModel(cfg, seed=0), batch, make_step(cfg), keep=True)
+    assert 0.0 <= float(r0.loss_terms[3]) < 1e-20
+    eta = r1.eta[1:].numpy()  # (T, B, 10)
+    v_low, i_high = ref[0, 1].numpy(), ref[0, 2].numpy()
+    below = np.maximum(v_low - eta[..., 1], 0.0) / cfg.drive.v_ref
+    above = np.maximum(np.hypot(eta[..., 2], eta[..., 3]) - i_high, 0.0) / cfg.drive.i_max
+    expected = 3.0 * (below ** 2 + above ** 2).mean()
+    assert expected > 1e-8  # the untrained controller does leave the cascade's envelope
+    assert float(r1.loss_terms[3]) == pytest.approx(expected, rel=1e-9)
