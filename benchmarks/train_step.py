@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import statistics
 import time
 from typing import Callable
@@ -147,9 +148,13 @@ def _nproc_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
         with open(path) as fh:
             together = json.load(fh)
     med = {k: statistics.median(v) for k, v in (("one", one), ("alone", alone), ("together", together))}
+    fixed, per_sample = _cost_model(med["one"], med["alone"], args.batch, n)
     summary = {"nproc": n, "batch": args.batch, "horizon": args.horizon, "unroll": unroll,
                "seconds_per_adam_step": med, "rounds": {"one": one, "alone": alone, "together": together},
-               "speedup": med["one"] / med["together"], "together_over_alone": med["together"] / med["alone"]}
+               "speedup": med["one"] / med["together"], "together_over_alone": med["together"] / med["alone"],
+               "fixed_seconds_per_adam_step": fixed, "seconds_per_sample_per_adam_step": per_sample,
+               "speedup_bound": (fixed + per_sample * args.batch) / (fixed + per_sample * args.batch / n),
+               "batch_for_1.6x": _batch_for(1.6, fixed, per_sample, n)}
     if args.json:
         print(json.dumps(summary, indent=2))
         return
@@ -160,6 +165,28 @@ def _nproc_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
     print(f"  {n} processes together, 1/{n} each    : {med['together']:8.3f} s")
     print(f"  speed-up {n} processes over 1: {summary['speedup']:.2f}x; together / alone "
           f"{summary['together_over_alone']:.2f} (1.0: the processes do not slow each other down)")
+    need = summary["batch_for_1.6x"]
+    steps = args.horizon
+    print(f"  cost per simulated step, from 'one' and 'alone': {1e6 * fixed / steps:.0f} us fixed + "
+          f"{1e6 * per_sample / steps:.2f} us per sample; with processes that do not slow each other down the "
+          f"speed-up is at most {summary['speedup_bound']:.2f}x at this mini-batch, 1.6x from a mini-batch of "
+          + (f"{need:.0f}" if math.isfinite(need) else "none (1.6x is out of reach for this N)"))
+
+
+def _cost_model(one: float, alone: float, batch: int, n: int) -> tuple[float, float]:
+    """``(fixed, per_sample)`` seconds per Adam step of ``t(B) = fixed + per_sample B``, fitted to the
+    whole mini-batch (``one``) and 1/n of it (``alone``), each the time of one Adam step."""
+    share = batch / n
+    per_sample = max(one - alone, 0.0) / (batch - share)
+    return max(one - per_sample * batch, 0.0), per_sample
+
+
+def _batch_for(speedup: float, fixed: float, per_sample: float, n: int) -> float:
+    """The mini-batch from which ``n`` processes that do not slow each other down reach ``speedup``
+    under the cost model of :func:`_cost_model` (infinite when they cannot)."""
+    if speedup >= n or per_sample <= 0:
+        return math.inf
+    return fixed * (speedup - 1) / (per_sample * (1 - speedup / n))
 
 
 def main() -> None:

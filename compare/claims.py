@@ -299,25 +299,28 @@ CLAIMS: tuple[ClaimDef, ...] = (
 )
 
 
+def _worse_text(s: dict[str, Any]) -> str:
+    ref = s.get("against", "the base controller")
+    if not s["worse_on"]:
+        return f"never worse than {ref} on {s['n']} scenarios"
+    worst = [f"{key} {w.value * scale:+.4g}{unit} on {w.scenario}" for key, _, _, scale, _ in never_worse.METRICS
+             for w in [s["worst"].get(key)] if w is not None and w.worse
+             for unit in [{"v_dc_min": " V", "i_g_max": " A", "cost": ""}.get(key, " ms")]]
+    return f"worse than {ref} on {len(s['worse_on'])} of {s['n']} scenarios; worst " + ", ".join(worst)
+
+
 def _never_worse_text(ev: Evidence) -> str:
-    parts = []
-    for c, s in ev.never_worse.items():
-        if not s["worse_on"]:
-            parts.append(f"{c}: never worse on {s['n']} scenarios")
-            continue
-        worst = [f"{key} {w.value * scale:+.4g}{unit} on {w.scenario}" for key, _, _, scale, _ in never_worse.METRICS
-                 for w in [s["worst"].get(key)] if w is not None and w.worse
-                 for unit in [{"v_dc_min": " V", "i_g_max": " A", "cost": ""}.get(key, " ms")]]
-        parts.append(f"{c}: worse on {len(s['worse_on'])} of {s['n']} scenarios; worst " + ", ".join(worst))
-    return "; ".join(parts)
+    return "; ".join(f"{c}: " + _worse_text(s) + (f"; {_worse_text(s['own'])}" if s.get("own") else "")
+                     for c, s in ev.never_worse.items())
 
 
 #: what a plug-in sold as safe must show (issue 16), beside the paper's claims
 CLAIMS = CLAIMS + (
-    ClaimDef("the plug-in never makes the drive worse than the base controller alone (every scenario of the run: "
-             "v_dc min, time outside the band, max abs(i_g), time above i_max, cost; "
-             "the 'never worse' table)", ("never_worse",), _never_worse_text,
-             lambda ev: not any(s["worse_on"] for s in ev.never_worse.values())),
+    ClaimDef("the plug-in never makes the drive worse than the base controller alone, nor than the cascade it is "
+             "added to (every scenario of the run: v_dc min, time outside the band, max abs(i_g), time above "
+             "i_max, cost; the 'never worse' table)", ("never_worse",), _never_worse_text,
+             lambda ev: not any(s["worse_on"] or (s.get("own") or {}).get("worse_on")
+                                for s in ev.never_worse.values())),
 )
 
 

@@ -54,6 +54,8 @@ class Controller:
         checkpoint; an option given on the command line whose value is a file replaces them
     role : ``"reference"`` (the base controller every other is compared with), ``"controller"``,
         or ``"bound"`` (the offline OCP bound: not a closed-loop controller)
+    plugs_into : for a plug-in added to a cascade other than the reference's, the registered
+        controller that is that cascade alone (the "never worse" table compares with both)
     """
 
     name: str
@@ -65,6 +67,7 @@ class Controller:
     depends: tuple[str, ...] = ("ocp",)
     needs: tuple[str, ...] = ()
     role: str = "controller"
+    plugs_into: str = ""
 
     def __post_init__(self) -> None:
         if self.role not in ROLES:

@@ -1,8 +1,10 @@
 """"Never worse than the base controller": the worst case, per family, of (plug-in minus base).
 
 A plug-in sold as safe must not make the drive worse than the controller it
-plugs into, on any scenario. For every scenario that both the base controller
-and a plug-in ran, each metric of :data:`METRICS` gives a difference signed so
+plugs into, on any scenario. Each plug-in is compared with the base controller
+and, when it is added to another cascade (:attr:`Controller.plugs_into
+<compare.controllers.Controller>`, e.g. the fault-tuned gains), with that
+cascade alone too. For every scenario that both the reference and a plug-in ran, each metric of :data:`METRICS` gives a difference signed so
 that a positive value is worse (the base's ``v_dc`` minimum minus the
 plug-in's; the plug-in's value minus the base's for the others). The worst case
 over a family is the largest difference and the scenario where it occurs; the
@@ -21,7 +23,7 @@ from typing import Any
 
 from . import controllers as registry
 
-__all__ = ["METRICS", "Worst", "plug_ins", "worst_cases", "summary", "table"]
+__all__ = ["METRICS", "Worst", "plug_ins", "against", "worst_cases", "summary", "table"]
 
 #: (metric, sign: +1 where higher is worse, -1 where lower is worse, column header, unit scale, tolerance)
 METRICS: tuple[tuple[str, int, str, float, float], ...] = (
@@ -53,21 +55,32 @@ def plug_ins(records: list[dict[str, Any]] | None = None) -> list[str]:
     return [n for n in names if n in ran]
 
 
-def _pairs(records: list[dict[str, Any]], controller: str) -> dict[str, list[tuple[str, dict, dict]]]:
-    """``family -> [(scenario, plug-in metrics, base metrics)]`` over the scenarios both ran without error."""
+def against(controller: str) -> list[str]:
+    """The controllers ``controller`` is compared with: the base controller, then the cascade it plugs into."""
     base = registry.reference().name
+    own = registry.get(controller).plugs_into
+    return [base] + ([own] if own and own != base else [])
+
+
+def _pairs(records: list[dict[str, Any]], controller: str, reference: str | None = None
+           ) -> dict[str, list[tuple[str, dict, dict]]]:
+    """``family -> [(scenario, plug-in metrics, reference metrics)]`` over the scenarios both ran without error
+    (``reference``: default the base controller)."""
+    ref = reference or registry.reference().name
     by = {(r["controller"], r["scenario"]): r for r in records if r.get("metrics")}
     out: dict[str, list[tuple[str, dict, dict]]] = {}
     for (c, sc), rec in by.items():
-        if c == controller and (base, sc) in by:
-            out.setdefault(rec["family"], []).append((sc, rec["metrics"], by[(base, sc)]["metrics"]))
+        if c == controller and (ref, sc) in by:
+            out.setdefault(rec["family"], []).append((sc, rec["metrics"], by[(ref, sc)]["metrics"]))
     return out
 
 
-def worst_cases(records: list[dict[str, Any]], controller: str) -> dict[str, tuple[int, dict[str, Worst]]]:
-    """``family -> (scenarios compared, metric -> Worst)`` for one plug-in, families in record order."""
+def worst_cases(records: list[dict[str, Any]], controller: str, reference: str | None = None
+                ) -> dict[str, tuple[int, dict[str, Worst]]]:
+    """``family -> (scenarios compared, metric -> Worst)`` for one plug-in against ``reference`` (default the
+    base controller), families in record order."""
     order = list(dict.fromkeys(r["family"] for r in records))
-    pairs = _pairs(records, controller)
+    pairs = _pairs(records, controller, reference)
     out = {}
     for fam in sorted(pairs, key=order.index):
         worst = {}
@@ -82,24 +95,34 @@ def worst_cases(records: list[dict[str, Any]], controller: str) -> dict[str, tup
     return out
 
 
+def _summary(records: list[dict[str, Any]], controller: str, reference: str) -> dict[str, Any]:
+    pairs = [p for ps in _pairs(records, controller, reference).values() for p in ps]
+    worse_on: set[str] = set()
+    worst: dict[str, Worst] = {}
+    for key, sign, _, _, tol in METRICS:
+        for sc, m, b in pairs:
+            d = sign * (m.get(key, math.nan) - b.get(key, math.nan))
+            if not math.isfinite(d):
+                continue
+            if d > tol:
+                worse_on.add(sc)
+            if key not in worst or d > worst[key].value:
+                worst[key] = Worst(d, sc, b.get(key, math.nan), d > tol)
+    return {"against": reference, "n": len(pairs), "worse_on": sorted(worse_on), "worst": worst}
+
+
 def summary(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per plug-in: ``n`` scenarios compared, ``worse_on`` the scenarios where some metric is worse,
-    ``worst`` the worst case per metric over all families (``Worst``)."""
+    """Per plug-in, against the base controller: ``against`` (its name), ``n`` scenarios compared,
+    ``worse_on`` the scenarios where some metric is worse, ``worst`` the worst case per metric over all
+    families (``Worst``); ``own``: the same against the cascade it plugs into, where that one ran
+    (else None)."""
     out = {}
+    ran = {r["controller"] for r in records}
     for c in plug_ins(records):
-        pairs = [p for ps in _pairs(records, c).values() for p in ps]
-        worse_on: set[str] = set()
-        worst: dict[str, Worst] = {}
-        for key, sign, _, _, tol in METRICS:
-            for sc, m, b in pairs:
-                d = sign * (m.get(key, math.nan) - b.get(key, math.nan))
-                if not math.isfinite(d):
-                    continue
-                if d > tol:
-                    worse_on.add(sc)
-                if key not in worst or d > worst[key].value:
-                    worst[key] = Worst(d, sc, b.get(key, math.nan), d > tol)
-        out[c] = {"n": len(pairs), "worse_on": sorted(worse_on), "worst": worst}
+        refs = [a for a in against(c) if a in ran]
+        if not refs or refs[0] != registry.reference().name:
+            continue
+        out[c] = {**_summary(records, c, refs[0]), "own": _summary(records, c, refs[1]) if len(refs) > 1 else None}
     return out
 
 
@@ -113,16 +136,19 @@ def _cell(w: Worst | None, scale: float, relative: bool = False) -> str:
 
 
 def table(records: list[dict[str, Any]]) -> str:
-    """The markdown table: one row per family and plug-in, the worst (plug-in minus base) per metric."""
-    header = ["family", "controller", "n", *[h for _, _, h, _, _ in METRICS], "worse on"]
+    """The markdown table: one row per family, plug-in and reference, the worst (plug-in minus reference)
+    per metric."""
+    header = ["family", "controller", "against", "n", *[h for _, _, h, _, _ in METRICS], "worse on"]
     rows = []
+    ran = {r["controller"] for r in records}
     for c in plug_ins(records):
-        for fam, (n, worst) in worst_cases(records, c).items():
-            pairs = _pairs(records, c)[fam]
-            worse = sum(any(sign * (m.get(k, math.nan) - b.get(k, math.nan)) > tol for k, sign, _, _, tol in METRICS)
-                        for _, m, b in pairs)
-            rows.append([fam, c, n, *[_cell(worst.get(k), s, relative=k == "i_g_max") for k, _, _, s, _ in METRICS],
-                         f"{worse} of {n}"])
+        for ref in [a for a in against(c) if a in ran]:
+            pairs_of = _pairs(records, c, ref)
+            for fam, (n, worst) in worst_cases(records, c, ref).items():
+                worse = sum(any(sign * (m.get(k, math.nan) - b.get(k, math.nan)) > tol
+                                for k, sign, _, _, tol in METRICS) for _, m, b in pairs_of[fam])
+                rows.append([fam, c, ref, n, *[_cell(worst.get(k), s, relative=k == "i_g_max")
+                                               for k, _, _, s, _ in METRICS], f"{worse} of {n}"])
     if not rows:
         return "No rPB controller ran beside the base controller in this run."
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

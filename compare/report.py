@@ -339,7 +339,8 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "## Never worse than the base controller?\n",
            "Per family and rPB controller, the worst case over the family of (rPB minus base), signed so that "
            "a positive value is worse (the base's v_dc min minus rPB's; rPB's value minus the base's for the "
-           "others), and the scenario where it occurs; **bold**: worse by more than rounding "
+           "others), and the scenario where it occurs; a plug-in added to another cascade is also compared "
+           "with that cascade alone (column 'against'); **bold**: worse by more than rounding "
            "(0.1 V, 0.1 A, one step, a cost of 1e-9). max abs(i_g) also relative to the base's. v_dc above "
            "the band counts in the time outside it.\n",
            never_worse.table(records), "",

@@ -352,10 +352,16 @@ class TrainParams(_Section):
     never_weight: float = _f(0.0, "nonneg", "weight of the never-worse barrier: relu of v_dc below the lowest v_dc "
                              "of the cascade alone on that profile (per unit of v_ref) and of |i_g| above its highest "
                              "(per unit of i_max), squared, at every step (0: no such term; rpb.imc.make_step)")
+    never_against: str = _f("own", "str", "the cascade whose extremes the never-worse barrier reads: 'own' (the "
+                            "controller section's, the cascade the plug-in is added to) or 'own+paper' (the stricter "
+                            "of that one's and the paper's gains', when they differ; rpb.imc.base_reference)")
 
     def _check(self) -> None:
         if self.lr_schedule not in ("constant", "cosine"):
             raise ConfigError(f"train.lr_schedule = {self.lr_schedule!r} is invalid: must be 'constant' or 'cosine'")
+        if self.never_against not in ("own", "own+paper"):
+            raise ConfigError(f"train.never_against = {self.never_against!r} is invalid: must be 'own' or "
+                              "'own+paper'")
         if self.ren_init not in ("random", "slow"):
             raise ConfigError(f"train.ren_init = {self.ren_init!r} is invalid: must be 'random' or 'slow'")
         if self.ren_tau_min > self.ren_tau_max:

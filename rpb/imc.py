@@ -46,7 +46,7 @@ from torch import Tensor, nn
 from ocp.backends import NUMPY, TORCH
 from ocp.closed_loop import simulate, torch_rows
 from ocp.loss import stage_loss, stage_terms
-from ocp.params import Config
+from ocp.params import Config, ControllerParams
 from ocp.per_unit import E_F, state_scale
 from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
@@ -173,17 +173,26 @@ def compares_to_base(cfg: Config) -> bool:
 def base_reference(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> np.ndarray:
     """(T, 3, B) what the cascade alone (u = 0) does on each profile: rows ``l_t`` (its stage loss at
     steps 1..T), its lowest ``v_dc`` (V) and its highest ``|i_g|`` (A) over the profile (the same at every t).
+    With ``train.never_against = 'own+paper'`` and a cascade other than the paper's, the extremes are the
+    stricter of the two cascades' (the higher lowest v_dc, the lower highest |i_g|): the plug-in is held
+    to be never worse than either.
 
     ``eta0`` (10, B): each sample's initial state. The reference of ``train.worse_weight`` and
     ``train.never_weight``.
     """
+    paper = cfg.replace(controller=ControllerParams())
+    also_paper = cfg.train.never_against == "own+paper" and paper.controller != cfg.controller
     out = []
     for k, pr in enumerate(profiles):
         eta = simulate(cfg, eta0[:, k], disturbance(pr, cfg.drive), with_signals=False)["eta"][1:]
         i_norm = np.hypot(eta[:, 2], eta[:, 3])
+        v_low, i_high = eta[:, 1].min(), i_norm.max()
+        if also_paper:
+            other = simulate(paper, initial_state(paper, pr), disturbance(pr, cfg.drive), with_signals=False)["eta"]
+            v_low = max(v_low, other[1:, 1].min())
+            i_high = min(i_high, np.hypot(other[1:, 2], other[1:, 3]).max())
         ones = np.ones_like(i_norm)
-        out.append(np.stack([stage_loss(eta[:, 1], i_norm, cfg, NUMPY), eta[:, 1].min() * ones,
-                             i_norm.max() * ones], axis=1))
+        out.append(np.stack([stage_loss(eta[:, 1], i_norm, cfg, NUMPY), v_low * ones, i_high * ones], axis=1))
     return np.stack(out, axis=2)
 
 

@@ -39,14 +39,36 @@ def test_summary_names_where_and_only_plug_ins_count() -> None:
     assert s["rpb"]["n"] == 4 and s["rpb"]["worse_on"] == ["a2", "b1"]
     table = never_worse.table(RECORDS)
     assert "**+10** a2" in table and "**+44 (+2.00 %)** a2" in table and table.count("1 of 2") == 2
+    assert s["rpb"]["against"] == "base" and s["rpb"]["own"] is None
 
 
 def test_claim_row_states_where_and_by_how_much() -> None:
     ev = claims.Evidence(None, None, RECORDS, never_worse=never_worse.summary(RECORDS))
     (row,) = claims.check(ev, claims.CLAIMS[-1:])
     assert row.verdict == "does not hold"
-    assert "worse on 2 of 4" in row.measured and "v_dc_min -10 V on a2" not in row.measured
+    assert "worse than base on 2 of 4" in row.measured and "v_dc_min -10 V on a2" not in row.measured
     assert "v_dc_min +10 V on a2" in row.measured and "cost +1.5 on b1" in row.measured
     good = [r for r in RECORDS if r["scenario"] in ("a1", "b2")]
     (ok,) = claims.check(claims.Evidence(None, None, good, never_worse=never_worse.summary(good)), claims.CLAIMS[-1:])
-    assert ok.verdict == "holds" and "never worse on 2 scenarios" in ok.measured
+    assert ok.verdict == "holds" and "never worse than base on 2 scenarios" in ok.measured
+
+
+def test_a_plug_in_on_another_cascade_is_compared_with_both(monkeypatch) -> None:
+    """``plugs_into``: rows and a summary against the base and against that cascade alone; the claim holds only
+    when the plug-in is worse than neither."""
+    from dataclasses import replace
+
+    from compare import controllers as registry
+
+    monkeypatch.setitem(registry.REGISTRY, "rpb-robust", replace(registry.get("rpb-robust"), plugs_into="pi-tuned-ff"))
+    recs = [_rec("base", "a1", "fa"), _rec("pi-tuned-ff", "a1", "fa", v_dc_min=4900.0, i_g_max=2100.0),
+            _rec("rpb-robust", "a1", "fa", v_dc_min=4890.0, i_g_max=2150.0)]
+    s = never_worse.summary(recs)["rpb-robust"]
+    assert s["against"] == "base" and s["worse_on"] == []  # 190 V above the base, 50 A below it
+    assert s["own"]["against"] == "pi-tuned-ff" and s["own"]["worse_on"] == ["a1"]
+    assert s["own"]["worst"]["v_dc_min"].value == 10.0 and s["own"]["worst"]["i_g_max"].value == 50.0
+    table = never_worse.table(recs)
+    assert "| fa | rpb-robust | base | 1 |" in table and "| fa | rpb-robust | pi-tuned-ff | 1 |" in table
+    (row,) = claims.check(claims.Evidence(None, None, recs, never_worse=never_worse.summary(recs)), claims.CLAIMS[-1:])
+    assert row.verdict == "does not hold" and "worse than pi-tuned-ff on 1 of 1" in row.measured
+    assert "never worse than base on 1 scenarios" in row.measured

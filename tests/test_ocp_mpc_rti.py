@@ -80,3 +80,21 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
         us.append(np.asarray(u).ravel())
     assert np.abs(us[0]).max() > 1e-3
     assert np.abs(us[0] - us[1]).max() <= 1e-5 * max(1.0, np.abs(us[0]).max())
+
+
+@needs_cc
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="known limitation: on partial-load faults the RTI offset u drifts with the "
+                   "current-PI integrators (u plus an integrator shift is a near-flat direction of the 10-step "
+                   "objective) and the steps after the fault clears diverge (README, 'Controllers')")
+def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
+    """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
+    from compare.scenarios import family
+    from ocp.steady_state import initial_state
+
+    sc = [s for s in family(cfg, "partial_load") if s.name == "partial_load_0.30_1.00"][0]
+    tr = mpc_rti_rollout(cfg, sc.profile, initial_state(cfg, sc.profile), oracle=False)
+    i_g = np.hypot(tr["eta"][:, 2], tr["eta"][:, 3])
+    assert tr["eta"][:, 1].max() <= cfg.drive.v_max
+    assert i_g.max() <= 1.1 * cfg.drive.i_max
+    assert np.abs(tr["u"][-300:]).max() <= 0.2  # steady state after the fault: u does not keep rotating

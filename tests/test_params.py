@@ -122,6 +122,8 @@ def test_simulate_cli_writes_and_refuses_overwrite(tmp_path, capsys):
 def test_ren_init_choices_are_checked():
     with pytest.raises(ConfigError, match=r"train\.ren_init = 'fast' is invalid: must be 'random' or 'slow'"):
         TrainParams(ren_init="fast")
+    with pytest.raises(ConfigError, match=r"train\.never_against = 'paper' is invalid: must be 'own' or 'own\+paper'"):
+        TrainParams(never_against="paper")
     with pytest.raises(ConfigError, match=r"train\.ren_tau_min = 500.0 is invalid: must be <= train\.ren_tau_max"):
         TrainParams(ren_tau_min=500.0)
     with pytest.raises(ConfigError, match=r"train\.ren_tau_max = 5000.0 is invalid: its pole .* < 1 - rpb\.eps"):

@@ -189,3 +189,23 @@ def test_never_worse_barrier_is_the_excess_over_the_cascades_extremes(active_cfg
     expected = 3.0 * (below ** 2 + above ** 2).mean()
     assert expected > 1e-8  # the untrained controller does leave the cascade's envelope
     assert float(r1.loss_terms[3]) == pytest.approx(expected, rel=1e-9)
+
+
+def test_never_worse_against_own_and_paper_takes_the_stricter_extremes():
+    """``train.never_against = 'own+paper'`` on a cascade with other gains: the floor of v_dc is the higher of
+    the two cascades' minima and the ceiling of |i_g| the lower of their maxima, each cascade from its own
+    operating point; with 'own' they are the own cascade's alone."""
+    from ocp.pi_variants import TUNED_FF, gains_file, run_with
+
+    own = Config(controller=gains_file(TUNED_FF))
+    prof = phase_drop(400, 100, 350, 1.0, "phase_b", load=0.5)
+    ref = {}
+    for against in ("own", "own+paper"):
+        cfg = own.replace(train=dataclasses.replace(own.train, never_weight=1.0, never_against=against))
+        ref[against] = make_batch(cfg, [prof]).reference[0, 1:, 0].numpy()
+    runs = {name: run_with(c.controller, c, prof)["eta"][1:] for name, c in (("own", own), ("paper", Config()))}
+    low = {k: e[:, 1].min() for k, e in runs.items()}
+    high = {k: np.hypot(e[:, 2], e[:, 3]).max() for k, e in runs.items()}
+    assert low["own"] != pytest.approx(low["paper"], abs=1.0)  # the two cascades do differ here
+    np.testing.assert_allclose(ref["own"], [low["own"], high["own"]], rtol=1e-12)
+    np.testing.assert_allclose(ref["own+paper"], [max(low.values()), min(high.values())], rtol=1e-12)
