@@ -13,7 +13,8 @@ other in this process:
 - ``mpc-rti`` (causal) for each horizon of ``--horizons``: the closed loop on the C path, with
   the Python path timed on the same steps (``rti.python_steps`` = all).
 
-"C" is the generated code called from Python through ``ctypes`` (what the suite measures);
+"C" is the generated code called from Python through ``ctypes`` (what the suite measures; for
+``mpc-rti`` each step's time is the least of its timing in the loop and ``rti.timing_replays`` replays);
 "C, no Python" replays the same inputs in a generated C program (:func:`ocp.codegen.time_in_c`),
 the time a target processor of this kind would see. Prints, per controller and path, median,
 p95 and worst step in us, the median and p95 as ratios to h and the median as a ratio to the

@@ -71,7 +71,10 @@ through ``ctypes``; the **Python path** evaluates the same ``Function`` in
 CasADi's virtual machine. ``step_time`` is the wall time of a whole step of
 the path used (what must fit into the period ``h``); on the C path the first
 ``rti.python_steps`` steps are also run through the Python path
-(``step_time_py``), which must give the same ``u``.
+(``step_time_py``), which must give the same ``u``, and every step is run
+``rti.timing_replays`` more times on its recorded inputs after the loop:
+its time is the least of those timings, since a process that shares the
+machine (the compare suite's other worker) only ever adds time to a step.
 """
 
 from __future__ import annotations
@@ -524,15 +527,15 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     step_time = np.zeros(steps)
     mem = np.asarray(ctl.init(eta[0], ctl.d_in(d_ctl, 0))).ravel()
     n_py = min(cfg.rti.python_steps, steps) if use_c else 0
-    mems_py = np.zeros((n_py, mem.size))  # the C step's memory of the first steps, replayed on the Python path
+    # the C step's memory at every step: replayed for the timing, and on the Python path for the first n_py
+    mems = np.zeros((steps if use_c else 0, mem.size))
     if use_c:
         cf = codegen.CFunction(ctl.step, ctl.so)
         cf.inputs[2][:] = mem
     for t in range(steps):
         d_in = ctl.d_in(d_ctl, t)
         if use_c:
-            if t < n_py:
-                mems_py[t] = cf.inputs[2]
+            mems[t] = cf.inputs[2]
             t0 = time.perf_counter()
             cf.inputs[0][:] = eta[t]
             cf.inputs[1][:] = d_in
@@ -555,7 +558,27 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     out = {"eta": eta, "u": u, "d": d_true, "signals": signals, "step_time": step_time, "solver_success": ok,
            "c_path": np.array(use_c)}
     if use_c:
-        out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ctl, mems_py, u))
+        for _ in range(cfg.rti.timing_replays):
+            np.minimum(step_time, _c_replay(cf, eta, d_ctl, ctl, mems, u), out=step_time)
+        out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ctl, mems[:n_py], u))
+    return out
+
+
+def _c_replay(cf: codegen.CFunction, eta: np.ndarray, d_ctl: np.ndarray, ctl: RtiController,
+              mems: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """(T,) seconds of each C step run again on its recorded state, disturbance input and memory; raises
+    if a step's ``u`` is not the loop's bit for bit."""
+    out = np.zeros(len(mems))
+    for t, mem in enumerate(mems):
+        d_in = ctl.d_in(d_ctl, t)
+        cf.inputs[2][:] = mem
+        t0 = time.perf_counter()
+        cf.inputs[0][:] = eta[t]
+        cf.inputs[1][:] = d_in
+        cf()
+        out[t] = time.perf_counter() - t0
+        if not np.array_equal(cf.outputs[0], u[t]):
+            raise RuntimeError(f"mpc-rti: the C step replayed at step {t} gave u = {cf.outputs[0]}, the loop {u[t]}")
     return out
 
 

@@ -428,6 +428,9 @@ class RtiParams(_Section):
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")
     python_steps: int = _f(100, "nonnegint", "C path: steps on which the CasADi (Python) step is also timed "
                            "and checked against the C step")
+    timing_replays: int = _f(2, "nonnegint", "C path: times every step is run again on its recorded inputs "
+                             "after the loop; step_time is the least of the 1 + timing_replays timings of each step "
+                             "(another process on the machine only ever adds time)")
 
     def _check(self) -> None:
         if self.qp_solver not in RTI_QP_SOLVERS:

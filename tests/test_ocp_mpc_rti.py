@@ -34,6 +34,27 @@ def test_c_and_python_paths_give_the_same_u_over_a_fault(cfg, eta0, oracle):
     assert c["step_time_py"].shape == (cfg.rti.python_steps,)
 
 
+@needs_cc
+def test_timing_replays_leave_the_run_alone_and_only_lower_the_step_times(cfg, eta0, monkeypatch):
+    """``rti.timing_replays``: the same trajectory bit for bit (each replayed step gives the loop's u, else the
+    run raises); each step's time is the least of its timings, so a replay that is slower changes nothing."""
+    from ocp import mpc_rti
+
+    prof = phase_drop(200, 50, 150, 0.8)
+    none = cfg.replace(rti=dataclasses.replace(cfg.rti, timing_replays=0))
+    plain = mpc_rti_rollout(none, prof, eta0, oracle=False, path="c")
+    real = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")  # replays that check u at every step
+    assert np.array_equal(plain["u"], real["u"]) and np.all(real["step_time"] > 0)
+    slow = np.full(prof.steps, 1.0)
+    monkeypatch.setattr(mpc_rti, "_c_replay", lambda *a: slow)
+    replayed = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")
+    assert np.array_equal(plain["u"], replayed["u"]) and np.array_equal(plain["eta"], replayed["eta"])
+    assert np.all(replayed["step_time"] < 1.0)  # the loop's own timings, not the slow replays'
+    fast = np.full(prof.steps, 1e-9)
+    monkeypatch.setattr(mpc_rti, "_c_replay", lambda *a: fast)
+    assert np.all(mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")["step_time"] == 1e-9)
+
+
 def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
     d = np.array([0.0, 3150.0, 0.0])
