@@ -167,8 +167,10 @@ register(Controller("base", "compare.controllers:run_base", "base (PI cascade)",
                     role="reference"))
 register(Controller("rpb", "rpb.export:run_rpb", "rPB", (("color", "tab:orange"),), options=("checkpoint",),
                     depends=("ocp", "rpb"), needs=("rpb/checkpoints/paper.safetensors",)))
-register(Controller("rpb-robust", "rpb.export:run_rpb_robust", "rPB robust", (("color", "tab:orange"), ("ls", ":")),
-                    options=("checkpoint",), depends=("ocp", "rpb"), needs=("rpb/checkpoints/robust.safetensors",)))
+# the robust rPB is trained on, and runs on, the fault-tuned cascade with feedforward (its checkpoint's gains)
+register(Controller("rpb-robust", "rpb.export:run_rpb_robust", "rPB robust (on pi-tuned-ff)",
+                    (("color", "tab:orange"), ("ls", ":")), options=("checkpoint",), depends=("ocp", "rpb"),
+                    needs=("rpb/checkpoints/robust.safetensors",), plugs_into="pi-tuned-ff"))
 register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True))
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
                     costly=True))

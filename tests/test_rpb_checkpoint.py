@@ -135,3 +135,30 @@ def test_load_controller_adopts_the_checkpoints_rpb_section(tmp_path, eta0):
     other = base_cfg.replace(drive=dataclasses.replace(base_cfg.drive, C=5e-3))
     with pytest.raises(ConfigError, match="drive.C"):
         load_controller(path, other)
+
+
+def test_a_checkpoint_on_another_cascade_runs_on_that_cascade(tmp_path):
+    """A plug-in trained on the fault-tuned gains runs on them, from their operating point at the profile's load:
+    with a zero offset it is that cascade alone (``pi-tuned-ff``), to the rounding of the two simulators."""
+    import torch
+
+    from ocp.pi_variants import TUNED_FF, gains_file, run_pi_tuned_ff
+    from ocp.scenarios import phase_drop
+    from rpb.checkpoint import load_controller, save
+    from rpb.export import run_rpb_robust
+    from rpb.imc import RpbModel
+
+    base_cfg = Config()
+    own = base_cfg.replace(controller=gains_file(TUNED_FF))
+    idle = RpbModel(own, seed=1)
+    with torch.no_grad():
+        idle.mlp.weights[-1].zero_()
+        idle.mlp.biases[-1].zero_()
+    path = save(tmp_path / "ff.safetensors", own, idle)
+    _, got = load_controller(path, base_cfg)
+    assert got.controller == own.controller and got.controller != base_cfg.controller
+    prof = phase_drop(400, 100, 300, 1.0, "phase_a", load=0.4)
+    traj = run_rpb_robust(base_cfg, prof, np.full(10, np.nan), checkpoint=path)  # eta0 gives way
+    ref = run_pi_tuned_ff(base_cfg, prof, None)
+    assert np.abs(traj["u"]).max() == 0.0
+    np.testing.assert_allclose(traj["eta"], ref["eta"], rtol=1e-9, atol=1e-9)
