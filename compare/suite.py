@@ -65,9 +65,10 @@ CORE_FILES = ("compare/controllers.py", "compare/metrics.py", "compare/scenarios
 
 
 def _files(path: Path) -> Iterator[Path]:
+    # code, weights and configs; not the JSON and markdown records of how a checkpoint was made
     if path.is_dir():
         for p in sorted(path.rglob("*")):
-            if p.suffix in (".py", ".safetensors", ".json", ".toml") and "__pycache__" not in p.parts:
+            if p.suffix in (".py", ".safetensors", ".toml") and "__pycache__" not in p.parts:
                 yield p
     elif path.is_file():
         yield path

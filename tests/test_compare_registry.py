@@ -84,6 +84,26 @@ def test_the_run_key_follows_the_registry(tmp_path: Path, monkeypatch: pytest.Mo
     assert run_key(cfg, {"zero": {"k": "1"}}) != edited
 
 
+def test_the_run_key_reads_code_weights_and_configs_not_records(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """In a folder of ``depends``, a checkpoint's weights or TOML change the key; its JSON facts and its
+    README (how it was made) do not, so that writing them down after a run keeps that run's key."""
+    cfg = load_config(None)
+    monkeypatch.setattr(registry, "ROOT", tmp_path)
+    for name, text in (("w.safetensors", "a"), ("w.toml", "a = 1\n"), ("w.json", "{}"), ("README.md", "a")):
+        (tmp_path / "ck" / name).parent.mkdir(exist_ok=True)
+        (tmp_path / "ck" / name).write_text(text)
+    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("ck",)))
+    key = run_key(cfg)
+    (tmp_path / "ck" / "w.json").write_text('{"trained": "again"}')
+    (tmp_path / "ck" / "README.md").write_text("b")
+    assert run_key(cfg) == key
+    for name in ("w.safetensors", "w.toml"):
+        (tmp_path / "ck" / name).write_text("changed = 2\n")
+        assert run_key(cfg) != key
+        key = run_key(cfg)
+
+
 def test_every_registered_controller_has_its_own_line_style() -> None:
     """Two controllers drawn alike could not be told apart in the report's figures."""
     looks = {}

@@ -162,3 +162,17 @@ def test_a_checkpoint_on_another_cascade_runs_on_that_cascade(tmp_path):
     ref = run_pi_tuned_ff(base_cfg, prof, None)
     assert np.abs(traj["u"]).max() == 0.0
     np.testing.assert_allclose(traj["eta"], ref["eta"], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["robust-stage1", "robust"])
+def test_shipped_robust_checkpoints_are_their_configs_on_the_pi_tuned_ff_cascade(name):
+    """Each robust checkpoint belongs to its shipped TOML (every section a model depends on), and that
+    TOML's cascade is pi-tuned-ff's, gain for gain (the two files hold one set of gains twice)."""
+    from ocp.params import load_config
+    from ocp.pi_variants import TUNED_FF, gains_file
+    from rpb.export import ROBUST
+
+    toml = ROBUST.parent / f"{name}.toml"
+    cfg = load_config(toml)
+    assert cfg.controller == gains_file(TUNED_FF)
+    checkpoint.load(ROBUST.parent / f"{name}.safetensors", cfg, ("drive", "controller", "loss", "rpb"))
