@@ -75,40 +75,35 @@ def _pairs(records: list[dict[str, Any]], controller: str, reference: str | None
     return out
 
 
+def _compare(pairs: list[tuple[str, dict, dict]]) -> tuple[dict[str, Worst], list[str]]:
+    """The worst case per metric over ``pairs`` (the largest signed difference; ties to the last scenario
+    name) and the scenarios where some metric is worse by more than its tolerance."""
+    worst: dict[str, Worst] = {}
+    worse_on: set[str] = set()
+    for key, sign, _, _, tol in METRICS:
+        diffs = [(sign * (m.get(key, math.nan) - b.get(key, math.nan)), sc, b.get(key, math.nan))
+                 for sc, m, b in pairs]
+        diffs = [d for d in diffs if math.isfinite(d[0])]
+        worse_on.update(sc for d, sc, _ in diffs if d > tol)
+        if diffs:
+            v, sc, bv = max(diffs)
+            worst[key] = Worst(v, sc, bv, v > tol)
+    return worst, sorted(worse_on)
+
+
 def worst_cases(records: list[dict[str, Any]], controller: str, reference: str | None = None
-                ) -> dict[str, tuple[int, dict[str, Worst]]]:
-    """``family -> (scenarios compared, metric -> Worst)`` for one plug-in against ``reference`` (default the
-    base controller), families in record order."""
+                ) -> dict[str, tuple[int, dict[str, Worst], list[str]]]:
+    """``family -> (scenarios compared, metric -> Worst, scenarios where it is worse)`` for one plug-in
+    against ``reference`` (default the base controller), families in record order."""
     order = list(dict.fromkeys(r["family"] for r in records))
     pairs = _pairs(records, controller, reference)
-    out = {}
-    for fam in sorted(pairs, key=order.index):
-        worst = {}
-        for key, sign, _, _, tol in METRICS:
-            diffs = [(sign * (m.get(key, math.nan) - b.get(key, math.nan)), sc, b.get(key, math.nan))
-                     for sc, m, b in pairs[fam]]
-            diffs = [d for d in diffs if math.isfinite(d[0])]
-            if diffs:
-                v, sc, bv = max(diffs)
-                worst[key] = Worst(v, sc, bv, v > tol)
-        out[fam] = (len(pairs[fam]), worst)
-    return out
+    return {fam: (len(pairs[fam]), *_compare(pairs[fam])) for fam in sorted(pairs, key=order.index)}
 
 
 def _summary(records: list[dict[str, Any]], controller: str, reference: str) -> dict[str, Any]:
     pairs = [p for ps in _pairs(records, controller, reference).values() for p in ps]
-    worse_on: set[str] = set()
-    worst: dict[str, Worst] = {}
-    for key, sign, _, _, tol in METRICS:
-        for sc, m, b in pairs:
-            d = sign * (m.get(key, math.nan) - b.get(key, math.nan))
-            if not math.isfinite(d):
-                continue
-            if d > tol:
-                worse_on.add(sc)
-            if key not in worst or d > worst[key].value:
-                worst[key] = Worst(d, sc, b.get(key, math.nan), d > tol)
-    return {"against": reference, "n": len(pairs), "worse_on": sorted(worse_on), "worst": worst}
+    worst, worse_on = _compare(pairs)
+    return {"against": reference, "n": len(pairs), "worse_on": worse_on, "worst": worst}
 
 
 def summary(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
@@ -143,12 +138,9 @@ def table(records: list[dict[str, Any]]) -> str:
     ran = {r["controller"] for r in records}
     for c in plug_ins(records):
         for ref in [a for a in against(c) if a in ran]:
-            pairs_of = _pairs(records, c, ref)
-            for fam, (n, worst) in worst_cases(records, c, ref).items():
-                worse = sum(any(sign * (m.get(k, math.nan) - b.get(k, math.nan)) > tol
-                                for k, sign, _, _, tol in METRICS) for _, m, b in pairs_of[fam])
+            for fam, (n, worst, worse_on) in worst_cases(records, c, ref).items():
                 rows.append([fam, c, ref, n, *[_cell(worst.get(k), s, relative=k == "i_g_max")
-                                               for k, _, _, s, _ in METRICS], f"{worse} of {n}"])
+                                               for k, _, _, s, _ in METRICS], f"{len(worse_on)} of {n}"])
     if not rows:
         return "No rPB controller ran beside the base controller in this run."
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]

@@ -22,12 +22,13 @@ RECORDS = [
 
 def test_worst_case_per_family_is_signed_so_that_positive_is_worse() -> None:
     w = never_worse.worst_cases(RECORDS, "rpb")
-    n, fa = w["fa"]
-    assert n == 2
+    n, fa, worse_fa = w["fa"]
+    assert n == 2 and worse_fa == ["a2"]
     assert fa["v_dc_min"].value == 10.0 and fa["v_dc_min"].scenario == "a2" and fa["v_dc_min"].worse
     assert fa["i_g_max"].value == 44.0 and fa["i_g_max"].worse
     assert fa["cost"].value == 0.0 and not fa["cost"].worse  # a2 ties the base, a1 is better
-    _, fb = w["fb"]
+    _, fb, worse_fb = w["fb"]
+    assert worse_fb == ["b1"]  # b2 differs by rounding only
     assert abs(fb["time_outside_band"].value - 0.1) < 1e-12 and fb["cost"].value == 1.5 and fb["cost"].scenario == "b1"
     assert abs(fb["v_dc_min"].value - 1e-9) < 1e-12 and not fb["v_dc_min"].worse  # within the tolerance
     assert "v_dc_max" not in fb  # a higher maximum inside the band is no harm; outside it counts as time
