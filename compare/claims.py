@@ -26,13 +26,30 @@ from .gaps import bound_check
 from . import never_worse
 from .metrics import current_spectrum, modulation_norm, residual, scenario_metrics, slice_trajectory
 
-__all__ = ["PAPER_CONTROLLER", "CLASSICAL", "Claim", "ClaimDef", "Evidence", "gap_closed", "gather", "CLAIMS",
-           "check"]
+__all__ = ["REALTIME_SCENARIO", "paper_controller", "realtime_nmpc", "classical", "Claim", "ClaimDef", "Evidence",
+           "gap_closed", "gather", "CLAIMS", "check"]
 
-#: the controller the paper's claims are about
-PAPER_CONTROLLER = "rpb"
-#: the real-time NMPC, and the scenario on which its computation time is judged
-REALTIME_NMPC, REALTIME_SCENARIO = "mpc-rti", "test_first"
+#: the scenario on which the real-time NMPC's computation time is judged
+REALTIME_SCENARIO = "test_first"
+
+
+def paper_controller() -> str | None:
+    """The controller the paper's claims are about: the registered plug-in of the paper (None without one)."""
+    c = registry.one(kind="plug-in", paper=True)
+    return c.name if c else None
+
+
+def realtime_nmpc() -> str | None:
+    """The causal real-time NMPC whose computation time the claims judge (None without one)."""
+    c = registry.one(kind="nmpc", causal=True, realtime=True)
+    return c.name if c else None
+
+
+def classical() -> list[str]:
+    """The classical baselines whose share of the gap to the bound is set against rPB's: the registered
+    cascades other than the reference, in registry order."""
+    return [c.name for c in registry.select(kind="cascade")]
+
 Trajs = dict[str, dict[str, np.ndarray]]
 Metrics = dict[str, float]
 
@@ -62,9 +79,9 @@ class Evidence:
     spectrum_base, spectrum_rpb : :func:`compare.metrics.current_spectrum` over the first fault
     onset_mg : max abs(m_g) of rPB and of the base in the first two grid periods of fault 1, the base's
         mean there and in the grid period before
-    realtime : :data:`REALTIME_NMPC`'s per-step time (``p95``, ``median``, s; ``path`` it was measured on)
-        and quality (``v_dc_min``, ``time_above_i_max``) and rPB's ``rpb_v_dc_min`` on
-        :data:`REALTIME_SCENARIO`, from the records
+    realtime : the :func:`realtime_nmpc` (``controller``), its per-step time (``p95``, ``median``, s;
+        ``path`` it was measured on) and quality (``v_dc_min``, ``time_above_i_max``) and rPB's
+        ``rpb_v_dc_min`` on :data:`REALTIME_SCENARIO`, from the records
     gap : :func:`gap_closed` on the test profile (or, where the bound lacks it, on ``test_first``)
     bounds : :func:`compare.gaps.bound_check` of the records, where the run has OCP bounds
     never_worse : :func:`compare.never_worse.summary` of the run (every rPB controller against the base on
@@ -89,21 +106,18 @@ class Evidence:
     never_worse: dict[str, dict[str, Any]] | None = None
 
 
-#: the classical baselines whose share of the gap to the bound is set against rPB's
-CLASSICAL = ("pi-tuned", "pi-ff", "pi-tuned-ff")
-
-
 def gap_closed(records: list[dict[str, Any]]) -> dict[str, Any] | None:
     """Share of the gap between the base controller and the OCP bound that each controller closes.
 
     On the scenario ``test`` where the bound has a record there, else ``test_first``; per controller
-    of :data:`CLASSICAL` and rPB that has a record on it: ``(J_base - J) / (J_base - J_bound)`` of the
-    cost and ``(v - v_base) / (v_bound - v_base)`` of the v_dc minimum (1: as good as the bound).
+    of :func:`classical` and the :func:`paper_controller` that has a record on it:
+    ``(J_base - J) / (J_base - J_bound)`` of the cost and ``(v - v_base) / (v_bound - v_base)`` of the
+    v_dc minimum (1: as good as the bound).
 
     Returns
     -------
-    ``{"scenario": name, "cost": {controller: share}, "v_dc_min": {controller: share}}``, or None
-    without a base and a bound record on either scenario.
+    ``{"scenario": name, "paper": paper controller, "cost": {controller: share},
+    "v_dc_min": {controller: share}}``, or None without a base and a bound record on either scenario.
     """
     base, bound = registry.reference().name, registry.bound().name
     for scenario in ("test", "test_first"):
@@ -113,8 +127,9 @@ def gap_closed(records: list[dict[str, Any]]) -> dict[str, Any] | None:
             break
     else:
         return None
-    out: dict[str, Any] = {"scenario": scenario, "cost": {}, "v_dc_min": {}}
-    for name in (*CLASSICAL, PAPER_CONTROLLER):
+    paper = paper_controller()
+    out: dict[str, Any] = {"scenario": scenario, "paper": paper, "cost": {}, "v_dc_min": {}}
+    for name in (*classical(), *([paper] if paper else [])):
         if name in m:
             for key, sign in (("cost", -1.0), ("v_dc_min", 1.0)):
                 gap = m[bound][key] - m[base][key]
@@ -134,8 +149,8 @@ def _gap_text(ev: Evidence) -> str:
 def _classical_short(ev: Evidence) -> bool:
     """rPB closes more of the gap than every classical baseline, in cost and in v_dc min."""
     g = ev.gap
-    return all(g[k].get(PAPER_CONTROLLER, -np.inf) > max((v for n, v in g[k].items() if n != PAPER_CONTROLLER),
-                                                          default=-np.inf) for k in ("cost", "v_dc_min"))
+    return all(g[k].get(g["paper"], -np.inf) > max((v for n, v in g[k].items() if n != g["paper"]),
+                                                    default=-np.inf) for k in ("cost", "v_dc_min"))
 
 
 def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
@@ -143,7 +158,7 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
     check = bound_check(records)
     ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records),
                   bounds=check if check["n"] else None, never_worse=never_worse.summary(records) or None)
-    base, rpb = trajs.get(registry.reference().name), trajs.get(PAPER_CONTROLLER)
+    base, rpb = trajs.get(registry.reference().name), trajs.get(paper_controller())
     f1, f2 = profile.faults[0], profile.faults[1]
     win1, win2 = (f1.start, f2.start), (f2.start, profile.steps)
 
@@ -170,19 +185,21 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
 
 
 def _realtime(records: list[dict[str, Any]]) -> dict[str, Any] | None:
-    """The real-time NMPC's per-step time and quality and rPB's v_dc min on :data:`REALTIME_SCENARIO`, or None.
+    """The :func:`realtime_nmpc`'s per-step time and quality and rPB's v_dc min on :data:`REALTIME_SCENARIO`,
+    or None.
 
     The NMPC's times are those of its generated-C path where it has one (else its Python path).
     """
     found = {r["controller"]: r["metrics"] for r in records
              if r.get("scenario") == REALTIME_SCENARIO and "metrics" in r}
-    nmpc, rpb = found.get(REALTIME_NMPC), found.get(PAPER_CONTROLLER)
+    name = realtime_nmpc()
+    nmpc, rpb = found.get(name), found.get(paper_controller())
     if nmpc is None or rpb is None:
         return None
     key = "step_time_c" if "step_time_c_p95" in nmpc else "step_time"
     if f"{key}_p95" not in nmpc:
         return None
-    return {"p95": nmpc[f"{key}_p95"], "median": nmpc[f"{key}_median"], "v_dc_min": nmpc["v_dc_min"],
+    return {"controller": name, "p95": nmpc[f"{key}_p95"], "median": nmpc[f"{key}_median"], "v_dc_min": nmpc["v_dc_min"],
             "time_above_i_max": nmpc["time_above_i_max"], "rpb_v_dc_min": rpb["v_dc_min"],
             "path": "generated C" if key == "step_time_c" else "Python"}
 
@@ -191,7 +208,7 @@ def _rt_text(ev: Evidence) -> str:
     rt, h = ev.realtime, ev.cfg.drive.h
     meets = "meets" if rt["p95"] < h else "does not meet"
     return (f"an NMPC {meets} the {1e6 * h:.0f} us period on this machine: p95 {1e6 * rt['p95']:.0f} us, "
-            f"v_dc min {rt['v_dc_min']:.1f} V ({REALTIME_NMPC}, {rt['path']}, {REALTIME_SCENARIO}; median "
+            f"v_dc min {rt['v_dc_min']:.1f} V ({rt['controller']}, {rt['path']}, {REALTIME_SCENARIO}; median "
             f"{1e6 * rt['median']:.0f} us, {1e3 * rt['time_above_i_max']:.1f} ms above i_max; rPB v_dc min "
             f"{rt['rpb_v_dc_min']:.1f} V)")
 

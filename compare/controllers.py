@@ -3,7 +3,9 @@
 Adding a controller is one :func:`register` call below (its runner lives in
 the module that owns it). The suite, the run key, the command line, the
 report's tables and figures all read the records; nothing else names a
-controller.
+controller: the claims and the "never worse" table pick controllers by their
+roles (:attr:`Controller.kind`, ``causal``, ``paper``, ``realtime``,
+``plugs_into``) through :func:`select` and :func:`one`.
 
 Every runner has the signature
 ``run(cfg, profile, eta0, *, plant_cfg=None, **options) -> dict`` and returns
@@ -27,12 +29,19 @@ from ocp.closed_loop import simulate
 from ocp.params import Config
 from ocp.scenarios import Profile, disturbance
 
-__all__ = ["Controller", "REGISTRY", "ROOT", "register", "get", "runner", "reference", "bound", "closed_loop",
-           "availability", "run_base"]
+__all__ = ["Controller", "KINDS", "REGISTRY", "ROOT", "register", "get", "select", "one", "runner", "reference",
+           "bound", "closed_loop", "availability", "run_base"]
 
 #: the repository root, against which ``depends`` and ``needs`` are resolved
 ROOT = Path(__file__).resolve().parent.parent
-ROLES = ("reference", "controller", "bound")
+#: what a controller is, by ``kind``
+KINDS = {
+    "reference": "the PI cascade alone (u = 0): the base every other controller is compared with",
+    "cascade": "a classical variant of the PI cascade (other gains, feedforward)",
+    "plug-in": "a learned offset added to a cascade (rPB)",
+    "nmpc": "a nonlinear model-predictive controller",
+    "bound": "the offline OCP bound: not a closed-loop controller",
+}
 
 
 @dataclass(frozen=True)
@@ -43,7 +52,7 @@ class Controller:
     ----------
     name : the name on the command line and in the report, e.g. ``"mpc-rti"``
     runner : ``"module:function"`` of its runner (see the module docstring); for the
-        ``bound`` role, the module that computes the bounds of a list of profiles
+        ``bound`` kind, the module that computes the bounds of a list of profiles
     label : what the legends and tables call it
     style : matplotlib keyword arguments of its lines, as ``((key, value), ...)``
     costly : True: it runs only on ``afe compare --costly-scenarios``
@@ -52,10 +61,14 @@ class Controller:
         their contents enter the run key of ``afe compare``
     needs : files (relative to the repository root) that must exist for it to run, e.g. a shipped
         checkpoint; an option given on the command line whose value is a file replaces them
-    role : ``"reference"`` (the base controller every other is compared with), ``"controller"``,
-        or ``"bound"`` (the offline OCP bound: not a closed-loop controller)
+    kind : one of :data:`KINDS`; exactly one controller is the ``"reference"`` and one the ``"bound"``
     plugs_into : for a plug-in added to a cascade other than the reference's, the registered
         controller that is that cascade alone (the "never worse" table compares with both)
+    causal : False for an oracle: it knows the disturbance ahead of time
+    paper : True for the paper's own designs (its PI cascade and its rPB): the paper's claims are
+        about the plug-in with ``paper=True``
+    realtime : True when it is built to compute each step within the sampling period h (the claims
+        judge the causal real-time NMPC's per-step time against h)
     """
 
     name: str
@@ -66,13 +79,16 @@ class Controller:
     options: tuple[str, ...] = ()
     depends: tuple[str, ...] = ("ocp",)
     needs: tuple[str, ...] = ()
-    role: str = "controller"
+    kind: str = ""
     plugs_into: str = ""
+    causal: bool = True
+    paper: bool = False
+    realtime: bool = False
 
     def __post_init__(self) -> None:
-        if self.role not in ROLES:
-            raise ValueError(f"controller {self.name!r}: role = {self.role!r} is invalid; valid: {', '.join(ROLES)}")
-        if ":" not in self.runner and self.role != "bound":
+        if self.kind not in KINDS:
+            raise ValueError(f"controller {self.name!r}: kind = {self.kind!r} is invalid; valid: {', '.join(KINDS)}")
+        if ":" not in self.runner and self.kind != "bound":
             raise ValueError(f"controller {self.name!r}: runner = {self.runner!r} must read 'module:function'")
 
     @property
@@ -111,27 +127,52 @@ def runner(name_or_path: str) -> Callable[..., dict[str, np.ndarray]]:
     return _import(name_or_path if ":" in name_or_path else get(name_or_path).runner)
 
 
-def _with_role(role: str) -> Controller:
-    found = [c for c in REGISTRY.values() if c.role == role]
+_FIELDS = ("kind", "plugs_into", "causal", "paper", "realtime", "costly")
+
+
+def select(**attrs: Any) -> list[Controller]:
+    """The registered controllers whose attributes equal ``attrs`` (e.g. ``kind="plug-in"``), in registry order."""
+    bad = [k for k in attrs if k not in _FIELDS]
+    if bad:
+        raise ValueError(f"cannot select controllers by {bad[0]!r}; valid: {', '.join(_FIELDS)}")
+    return [c for c in REGISTRY.values() if all(getattr(c, k) == v for k, v in attrs.items())]
+
+
+def _described(attrs: dict[str, Any]) -> str:
+    return ", ".join(f"{k}={v!r}" for k, v in attrs.items())
+
+
+def one(**attrs: Any) -> Controller | None:
+    """The one registered controller with ``attrs`` (see :func:`select`); None where there is none, a ValueError
+    where there are several."""
+    found = select(**attrs)
+    if len(found) > 1:
+        raise ValueError(f"the registry must hold at most one controller with {_described(attrs)}, it holds "
+                         f"{[c.name for c in found]}")
+    return found[0] if found else None
+
+
+def _exactly_one(kind: str) -> Controller:
+    found = select(kind=kind)
     if len(found) != 1:
-        raise ValueError(f"the registry must hold exactly one {role!r} controller, it holds "
+        raise ValueError(f"the registry must hold exactly one {kind!r} controller, it holds "
                          f"{[c.name for c in found]}")
     return found[0]
 
 
 def reference() -> Controller:
     """The base controller: every other controller's residuals and differences are taken against it."""
-    return _with_role("reference")
+    return _exactly_one("reference")
 
 
 def bound() -> Controller:
     """The offline OCP bound."""
-    return _with_role("bound")
+    return _exactly_one("bound")
 
 
 def closed_loop() -> list[str]:
     """Names of the closed-loop controllers (what ``afe simulate`` can run)."""
-    return [c.name for c in REGISTRY.values() if c.role != "bound"]
+    return [c.name for c in REGISTRY.values() if c.kind != "bound"]
 
 
 def availability(options: dict[str, dict[str, Any]] | None = None) -> dict[str, str]:
@@ -164,27 +205,32 @@ def run_base(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Conf
 
 
 register(Controller("base", "compare.controllers:run_base", "base (PI cascade)", (("color", "tab:blue"),),
-                    role="reference"))
+                    kind="reference", paper=True, realtime=True))
 register(Controller("rpb", "rpb.export:run_rpb", "rPB", (("color", "tab:orange"),), options=("checkpoint",),
-                    depends=("ocp", "rpb"), needs=("rpb/checkpoints/paper.safetensors",)))
+                    depends=("ocp", "rpb"), needs=("rpb/checkpoints/paper.safetensors",), kind="plug-in",
+                    paper=True, realtime=True))
 # the robust rPB is trained on, and runs on, the fault-tuned cascade with feedforward (its checkpoint's gains)
 register(Controller("rpb-robust", "rpb.export:run_rpb_robust", "rPB robust (on pi-tuned-ff)",
                     (("color", "tab:orange"), ("ls", ":")), options=("checkpoint",), depends=("ocp", "rpb"),
-                    needs=("rpb/checkpoints/robust.safetensors",), plugs_into="pi-tuned-ff"))
-register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True))
+                    needs=("rpb/checkpoints/robust.safetensors",), kind="plug-in", plugs_into="pi-tuned-ff",
+                    realtime=True))
+register(Controller("mpc", "ocp.mpc:run_mpc", "NMPC (Ipopt, causal)", (("color", "tab:green"),), costly=True,
+                    kind="nmpc"))
 register(Controller("mpc-oracle", "ocp.mpc:run_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
-                    costly=True))
-register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), role="bound"))
+                    costly=True, kind="nmpc", causal=False))
+register(Controller("ocp", "ocp.bounds", "OCP bound", (("color", "k"), ("ls", "--")), kind="bound", causal=False))
 register(Controller("mpc-rti", "ocp.mpc_rti:run_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),),
-                    options=("path",)))
+                    options=("path",), kind="nmpc", realtime=True))
 register(Controller("mpc-rti-oracle", "ocp.mpc_rti:run_mpc_rti_oracle", "NMPC (RTI, oracle)",
-                    (("color", "tab:brown"),), options=("path",)))
+                    (("color", "tab:brown"),), options=("path",), kind="nmpc", causal=False, realtime=True))
 # classical baselines beyond the paper's gains (ocp.pi_variants)
 register(Controller("pi-ff", "ocp.pi_variants:run_pi_ff", "PI + load-power feedforward",
-                    (("color", "tab:olive"), ("ls", "-.")), depends=("ocp",)))
+                    (("color", "tab:olive"), ("ls", "-.")), depends=("ocp",), kind="cascade", realtime=True))
 register(Controller("pi-tuned", "ocp.pi_variants:run_pi_tuned", "PI, fault-tuned gains",
                     (("color", "tab:cyan"), ("ls", "-.")), options=("gains",),
-                    depends=("ocp", "rpb/checkpoints/pi-tuned.toml"), needs=("rpb/checkpoints/pi-tuned.toml",)))
+                    depends=("ocp", "rpb/checkpoints/pi-tuned.toml"), needs=("rpb/checkpoints/pi-tuned.toml",),
+                    kind="cascade", realtime=True))
 register(Controller("pi-tuned-ff", "ocp.pi_variants:run_pi_tuned_ff", "PI, fault-tuned gains + feedforward",
                     (("color", "tab:pink"), ("ls", "-.")), options=("gains",),
-                    depends=("ocp", "rpb/checkpoints/pi-tuned-ff.toml"), needs=("rpb/checkpoints/pi-tuned-ff.toml",)))
+                    depends=("ocp", "rpb/checkpoints/pi-tuned-ff.toml"), needs=("rpb/checkpoints/pi-tuned-ff.toml",),
+                    kind="cascade", realtime=True))

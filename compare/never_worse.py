@@ -12,7 +12,7 @@ plug-in was worse there when it exceeds the metric's tolerance
 (:data:`METRICS`: below it the difference is rounding or a single step of
 the 250 us grid that rounds both ways).
 
-The plug-ins are the registered controllers whose runner lives in ``rpb``.
+The plug-ins are the registered controllers of kind ``"plug-in"``.
 """
 
 from __future__ import annotations
@@ -47,8 +47,8 @@ class Worst:
 
 
 def plug_ins(records: list[dict[str, Any]] | None = None) -> list[str]:
-    """Registered rPB controllers (runner in ``rpb``), in registry order; those in ``records`` if given."""
-    names = [c.name for c in registry.REGISTRY.values() if c.runner.startswith("rpb.")]
+    """Registered plug-ins (kind ``"plug-in"``), in registry order; those in ``records`` if given."""
+    names = [c.name for c in registry.select(kind="plug-in")]
     if records is None:
         return names
     ran = {r["controller"] for r in records}

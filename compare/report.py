@@ -236,7 +236,7 @@ def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config
     """Write the figures that this run's data allow; ``(caption, path)`` each."""
     f1 = (test.faults[0].start, test.faults[0].end)
     pair = {k: v for k, v in trajs.get("test", {}).items()
-            if k in (registry.reference().name, claim_table.PAPER_CONTROLLER)}
+            if k in (registry.reference().name, claim_table.paper_controller())}
     figs: list[tuple[str, Path]] = []
 
     def failed(scenario: str) -> str:

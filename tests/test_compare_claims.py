@@ -32,9 +32,9 @@ def holding() -> Evidence:
         spectrum_base=dict(_PEAKS),
         spectrum_rpb={**_PEAKS, "i_b_peak_550": 5.0, "i_b_peak_650": 6.0},
         onset_mg=(P.m_max, 0.6, 0.5, 0.55),
-        realtime={"p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
+        realtime={"controller": "mpc-rti", "p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
                   "rpb_v_dc_min": 4851.0, "path": "generated C"},
-        gap={"scenario": "test", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
+        gap={"scenario": "test", "paper": "rpb", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
         bounds={"n": 118, "resolved": ["test_first"], "beaten": [], "failed": []},
         never_worse={"rpb": {"n": 167, "worse_on": [], "worst": {"v_dc_min": Worst(-1.0, "test", 4708.0, False)}}},
     )

@@ -33,7 +33,7 @@ def run_zero(cfg, profile, eta0, *, plant_cfg=None, **_: Any) -> dict[str, np.nd
 def test_a_registered_controller_runs_through_the_suite_and_the_report(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     zero = registry.Controller("zero", f"{__name__}:run_zero", "never acts", (("color", "tab:purple"),),
-                               depends=("tests/test_compare_registry.py",))
+                               depends=("tests/test_compare_registry.py",), kind="plug-in")
     monkeypatch.setitem(registry.REGISTRY, "zero", zero)
     seen: dict[str, list[str]] = {}
     for name in ("fig_cost_distribution", "fig_bound_traces"):
@@ -76,7 +76,8 @@ def test_the_run_key_follows_the_registry(tmp_path: Path, monkeypatch: pytest.Mo
     monkeypatch.setattr(registry, "ROOT", tmp_path)
     (tmp_path / "dep.py").write_text("x = 1\n")
     before = run_key(cfg)
-    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("dep.py",)))
+    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("dep.py",),
+                                                                              kind="plug-in"))
     registered = run_key(cfg)
     (tmp_path / "dep.py").write_text("x = 2\n")
     edited = run_key(cfg)
@@ -93,7 +94,8 @@ def test_the_run_key_reads_code_weights_and_configs_not_records(tmp_path: Path,
     for name, text in (("w.safetensors", "a"), ("w.toml", "a = 1\n"), ("w.json", "{}"), ("README.md", "a")):
         (tmp_path / "ck" / name).parent.mkdir(exist_ok=True)
         (tmp_path / "ck" / name).write_text(text)
-    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("ck",)))
+    monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("ck",),
+                                                                              kind="plug-in"))
     key = run_key(cfg)
     (tmp_path / "ck" / "w.json").write_text('{"trained": "again"}')
     (tmp_path / "ck" / "README.md").write_text("b")
@@ -119,15 +121,21 @@ def test_registry_errors_name_what_is_allowed(monkeypatch: pytest.MonkeyPatch) -
     with pytest.raises(ValueError, match="unknown controller 'nope'; valid: base, rpb"):
         registry.get("nope")
     with pytest.raises(ValueError, match="registered already"):
-        registry.register(registry.Controller("base", "a:b", "again"))
-    with pytest.raises(ValueError, match="role = 'boss' is invalid; valid: reference, controller, bound"):
-        registry.Controller("x", "a:b", "x", role="boss")
+        registry.register(registry.Controller("base", "a:b", "again", kind="reference"))
+    with pytest.raises(ValueError, match="kind = 'boss' is invalid; valid: reference, cascade, plug-in, nmpc, bound"):
+        registry.Controller("x", "a:b", "x", kind="boss")
+    with pytest.raises(ValueError, match="kind = '' is invalid"):
+        registry.Controller("x", "a:b", "x")
+    with pytest.raises(ValueError, match="cannot select controllers by 'role'; valid: kind, plugs_into"):
+        registry.select(role="reference")
+    with pytest.raises(ValueError, match=r"at most one controller with kind='plug-in', it holds \['rpb', 'rpb-robust'\]"):
+        registry.one(kind="plug-in")
     with pytest.raises(ConfigError, match="controller 'mpc' takes no options"):
         parse_options(["mpc.checkpoint=x"])
     with pytest.raises(ConfigError, match="must read NAME.KEY=VALUE"):
         parse_options(["rpb-checkpoint"])
     monkeypatch.setitem(registry.REGISTRY, "second-base", registry.Controller("second-base", "a:b", "b",
-                                                                              role="reference"))
+                                                                              kind="reference"))
     with pytest.raises(ValueError, match="exactly one 'reference' controller"):
         registry.reference()
 

@@ -165,7 +165,8 @@ def test_suite_resolves_a_beaten_bound_and_bounds_mismatch_on_its_plant(tmp_path
 
     monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setitem(registry.REGISTRY, "planted",
-                        registry.Controller("planted", f"{__name__}:run_planted", "planted optimum"))
+                        registry.Controller("planted", f"{__name__}:run_planted", "planted optimum",
+                                            kind="nmpc", causal=False))
     cfg = load_config_text(tmp_path, "[scenarios]\nfault_start = 40\nfault_length = 120\nfault_jitter = 10\n"
                                      "horizon = 240\n[ocp]\nmax_iter = 3\n")  # a poor bound: 3 iterations
     held, mism = select(cfg, ["heldout:0"])[0], select(cfg, ["mismatch:0"])[0]

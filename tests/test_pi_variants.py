@@ -64,7 +64,7 @@ def test_tuned_runners_use_the_plant_of_the_scenario(cfg, eta0):
 def test_registered_on_every_family():
     for name in ("pi-tuned", "pi-ff", "pi-tuned-ff"):
         c = registry.get(name)
-        assert not c.costly and c.role == "controller"
+        assert not c.costly and c.kind == "cascade"
     assert registry.availability()["pi-tuned"] == "ok"
 
 
