@@ -20,8 +20,9 @@ import numpy as np
 from ocp import codegen
 from ocp.atomic import atomic_write
 from ocp.jsonio import dumps
+from ocp.grid_predictor import prediction_errors
 from ocp.params import Config
-from ocp.scenarios import Profile
+from ocp.scenarios import Profile, disturbance
 
 from . import claims as claim_table
 from . import never_worse
@@ -29,7 +30,7 @@ from . import controllers as registry
 from . import figures
 from .claims import Claim
 from .gaps import bound_check, bound_gaps
-from .scenarios import FIRST_FAULT_RECOVERY
+from .scenarios import FIRST_FAULT_RECOVERY, family
 
 __all__ = ["metrics_table", "write_report", "REPORT_FILES"]
 
@@ -169,6 +170,41 @@ def _step_times(records: list[dict[str, Any]], h: float) -> str:
     return _md_table(["controller", "path", "runs", "median [us]", "p95, worst run [us]", "worst step [us]",
                       "p95 / h", "v_dc min [V]", "outside band max [ms]", "> i_max max [ms]", "cost mean",
                       "failed online solves"], rows)
+
+
+def _prediction_table(records: list[dict[str, Any]], cfg: Config) -> str:
+    """Per family: RMS grid-voltage prediction error over the horizon of the causal predictors.
+
+    From the scenarios' disturbances alone (no controller run): per scenario the mean, over the steps
+    whose horizon of ``rti.horizon`` steps touches a fault, of the RMS error of
+    :func:`ocp.grid_predictor.prediction_errors`, and the same over the steps of a fault from a quarter
+    period after its onset to a horizon before its end; then the mean and the largest over the family.
+    """
+    n, q = cfg.rti.horizon, cfg.drive.steps_per_period // 4
+    rows = []
+    names = {r["scenario"] for r in records}
+    for fam in dict.fromkeys(r["family"] for r in records):
+        scs = [sc for sc in family(cfg, fam) if sc.name in names and sc.profile.faults]
+        if not scs:
+            continue
+        touch: dict[str, list[float]] = {"held": [], "sequences": []}
+        inside: dict[str, list[float]] = {"held": [], "sequences": []}
+        for sc in scs:
+            e = prediction_errors(disturbance(sc.profile, cfg.drive), n, cfg)
+            mask = np.convolve(sc.profile.fault_mask(), np.ones(n), "full")[n - 1:n - 1 + e["held"].size] > 0
+            steady = np.zeros_like(mask)
+            for f in sc.profile.faults:
+                steady[f.start + q:max(f.start + q, f.end - n)] = True
+            for k in touch:
+                touch[k].append(float(e[k][mask].mean()))
+                if steady.any():
+                    inside[k].append(float(e[k][steady].mean()))
+        rows.append([fam, len(scs), *[f(touch[k]) for k in ("held", "sequences") for f in (np.mean, np.max)],
+                     *[_nan(np.mean, np.array(inside[k])) for k in ("held", "sequences")]])
+    if not rows:
+        return "No scenario of this run has a fault."
+    return _md_table(["family", "scenarios", "held vector mean [V]", "held vector worst [V]", "sequences mean [V]",
+                      "sequences worst [V]", "held, inside the fault [V]", "sequences, inside the fault [V]"], rows)
 
 
 def _spectrum_table(records: list[dict[str, Any]], scenario: str) -> str:
@@ -344,6 +380,14 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "(0.1 V, 0.1 A, one step, a cost of 1e-9). max abs(i_g) also relative to the base's. v_dc above "
            "the band counts in the time outside it.\n",
            never_worse.table(records), "",
+           "## Causal grid-voltage prediction\n",
+           f"RMS error of the predicted grid voltage over a horizon of {cfg.rti.horizon} steps "
+           f"(`rti.horizon`), from the scenarios' disturbances alone: the held vector (the measured vector "
+           "rotating at the nominal frequency) and the positive and negative sequence of `ocp.grid_predictor` "
+           "(what `mpc` and `mpc-rti` predict with). Per scenario the mean over the steps whose horizon touches "
+           "a fault (including the steps before an onset or a clearance that no causal prediction can know), "
+           "then the mean and the worst scenario of the family; 'inside the fault': the steps from a quarter "
+           "period after an onset to a horizon before the clearance.\n", _prediction_table(records, cfg), "",
            "## Spectrum of i_g during the first fault of the test profile\n",
            "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "
            "2 kHz.\n", _spectrum_table(records, "test"), "",

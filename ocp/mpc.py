@@ -9,15 +9,12 @@ as the warm start of the next step. The shaft trajectory ``w``, ``tau_m`` over
 the horizon, which ``u`` cannot change, is predicted by simulating the closed
 loop on the predicted disturbance.
 
-- **causal** (``run_mpc``): the measured grid voltage held as it is over the
-  horizon, as a real drive holds it: constant in its synchronous (PLL) frame,
-  i.e. the measured phasor rotating at the nominal grid frequency,
-  ``v_g(t+k) = Rot(2 pi f h k) v_g(t)``, and the measured load torque held
-  constant. It uses only the present measurement. (Freezing the vector in the
-  alpha-beta frame instead would be wrong by 90 degrees at the end of the
-  default 20-step horizon even without a fault.) During an unbalanced fault the
-  true vector is an ellipse, not a rotating phasor, and the prediction misses
-  the negative-sequence part.
+- **causal** (``run_mpc``): the grid voltage predicted from its positive and
+  negative sequence, estimated from the measurements up to ``t``
+  (:mod:`ocp.grid_predictor`: exact once a fault of constant shape has lasted a
+  quarter period, a fit to the samples since an onset or a clearance before
+  that), each rotating its own way over the horizon; the measured load torque
+  held constant.
 - **oracle** (``run_mpc_oracle``): the true future ``d_{t..t+N-1}``; past the end
   of the profile the grid continues as the profile's last event leaves it.
 
@@ -41,12 +38,12 @@ from typing import Any
 import numpy as np
 
 from .closed_loop import SIGNALS, closed_loop_function, signals_function, simulate
-from .frames import rotate
+from .grid_predictor import predict, sequence_estimates
 from .nlp import PlantNlp, build_nlp
 from .params import Config
 from .scenarios import Profile, disturbance
 
-__all__ = ["held_disturbance", "run_mpc", "run_mpc_oracle", "mpc_rollout"]
+__all__ = ["run_mpc", "run_mpc_oracle", "mpc_rollout"]
 
 _K_TAU = SIGNALS.index("tau_m")
 _K_M = SIGNALS.index("m_a")
@@ -61,16 +58,6 @@ def _mpc_nlp(cfg: Config) -> PlantNlp:
     return nlp
 
 
-def held_disturbance(d_t: np.ndarray, n: int, cfg: Config) -> np.ndarray:
-    """(n, 3) causal prediction from the measurement ``d_t = [tau_l, v_a, v_b]`` (3,).
-
-    The load torque is held; the grid-voltage vector is held in the frame rotating at the
-    nominal grid frequency ``f``: ``v_g(t+k) = Rot(2 pi f h k) v_g(t)``, k = 0..n-1.
-    """
-    p = cfg.drive
-    return np.column_stack([np.full(n, d_t[0]), *rotate(d_t[1], d_t[2], p.w_grid * p.h * np.arange(n))])
-
-
 def _shift(v: np.ndarray, width: int) -> np.ndarray:
     """Drop the first step of a per-step vector and repeat the last (the warm start of the next step)."""
     return np.concatenate([v[width:], v[-width:]])
@@ -83,7 +70,7 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
     Parameters
     ----------
     cfg : the model the controller predicts with (``cfg.mpc``: horizon, max_iter, u_weight)
-    oracle : predict with the true future disturbance instead of the held measurement
+    oracle : predict with the true future disturbance instead of the causal prediction
     plant_cfg : the drive it acts on (default ``cfg``)
 
     Returns
@@ -97,7 +84,9 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
     nlp = _mpc_nlp(cfg)
     steps = profile.steps
     d_true = disturbance(profile, plant.drive)
-    d_model = disturbance(dataclasses.replace(profile, steps=steps + n), cfg.drive) if oracle else None
+    # causal: the sequence estimates of ocp.grid_predictor, row t from the measurements of steps 0..t only
+    d_model = disturbance(dataclasses.replace(profile, steps=steps + n), cfg.drive) if oracle else \
+        sequence_estimates(d_true, cfg)
     f_plant = closed_loop_function(plant)
     f_sig = signals_function(cfg)
     eta = np.zeros((steps + 1, 10))
@@ -109,7 +98,7 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
     x_prev = lam_x = lam_g = None
     for t in range(steps):
         t0 = time.perf_counter()
-        d_hat = d_model[t:t + n] if oracle else held_disturbance(d_true[t], n, cfg)
+        d_hat = d_model[t:t + n] if oracle else predict(d_model[t], n, cfg)
         pred = simulate(cfg, eta[t], d_hat)  # shaft prediction (independent of u) and the u = 0 guess
         pe = pred["eta"]
         if x_prev is None:
@@ -139,7 +128,7 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
 
 def run_mpc(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
             **_: Any) -> dict[str, np.ndarray]:
-    """Causal NMPC (measured grid-voltage phasor held in its rotating frame); see :func:`mpc_rollout`."""
+    """Causal NMPC (grid voltage predicted from its estimated sequences); see :func:`mpc_rollout`."""
     return mpc_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg)
 
 

@@ -58,10 +58,10 @@ loop takes over until the current is back (a guard against the divergence of a s
 Gauss-Newton iteration per step on deep, unbalanced faults). ``solver_success`` records each
 step (False: fallback).
 
-Prediction of the disturbance: **causal** (``mpc-rti``) holds the measured
-grid-voltage phasor rotating at the nominal frequency and the load torque, as
-:func:`ocp.mpc.held_disturbance` (computed inside the step); **oracle**
-(``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
+Prediction of the disturbance: **causal** (``mpc-rti``) is given the positive- and
+negative-sequence estimate of :mod:`ocp.grid_predictor` (from the grid voltage measured up to
+``t``; the load torque held) and rotates each sequence its own way over the horizon inside the
+step; **oracle** (``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
 
 The whole step (feedback, shift, preparation) is one CasADi MX ``Function``
 ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok)``, whose ``mem`` holds
@@ -91,7 +91,7 @@ import numpy as np
 from . import codegen
 from .backends import CASADI
 from .closed_loop import SIGNALS, signals_function, step
-from .frames import rotate
+from .grid_predictor import NS as N_SEQ, predicted_step, sequence_estimates
 from .per_unit import state_scale
 from .params import Config
 from .pi_cascade import norm2
@@ -146,13 +146,10 @@ def _current(cfg: Config) -> ca.Function:
     return ca.Function("rti_current", [z], [i_pu, ca.jacobian(i_pu, z)])
 
 
-def _held(cfg: Config, d_t: ca.MX, n: int) -> ca.MX:
-    """(3, n) causal prediction of :func:`ocp.mpc.held_disturbance` as an MX expression of ``d_t`` (3)."""
-    p = cfg.drive
-    cols = []
-    for k in range(n):
-        cols.append(ca.vertcat(d_t[0], *rotate(d_t[1], d_t[2], p.w_grid * p.h * k)))
-    return ca.horzcat(*cols)
+def _predicted(cfg: Config, s: ca.MX, n: int) -> ca.MX:
+    """(3, n) causal prediction on steps ``t .. t+n-1`` from the sequence estimate ``s`` (5) of
+    :mod:`ocp.grid_predictor` (its one formula, :func:`~ocp.grid_predictor.predicted_step`)."""
+    return ca.horzcat(*[ca.vertcat(*predicted_step(s, k, cfg)) for k in range(n)])
 
 
 @dataclass(frozen=True)
@@ -398,7 +395,8 @@ class RtiController:
     ----------
     step : ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok[2])`` (``ok = [QP accepted, its largest
         constraint violation]``, for hpipm also its largest multiplier); ``d_in`` is the measured
-        ``d_t`` (3) (causal) or ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) (oracle)
+        sequence estimate ``[tau_l, v+ (2), v- (2)]`` of :mod:`ocp.grid_predictor` (5) (causal) or
+        ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) (oracle)
     init : ``rti_init(eta[10], d_in) -> mem``: the cold start (base-controller rollout)
     oracle : whether ``d_in`` is the true future
     so : the compiled ``step`` (None without a C compiler or with ``rti.codegen = false``)
@@ -415,7 +413,8 @@ class RtiController:
     libs: tuple[str, ...]
 
     def d_in(self, d: np.ndarray, t: int) -> np.ndarray:
-        """The ``d_in`` of step ``t`` from the disturbance ``d`` (T + N + 1, 3) (oracle) or (T, 3) (causal)."""
+        """The ``d_in`` of step ``t`` from the disturbance ``d`` (T + N + 1, 3) (oracle) or the sequence
+        estimates (T, 5) of :func:`ocp.grid_predictor.sequence_estimates` (causal)."""
         return d[t:t + self.horizon + 1].ravel() if self.oracle else d[t]
 
 
@@ -433,10 +432,10 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     lay = _Layout(n)
     sc = ca.DM(state_scale(cfg))
     eta = ca.MX.sym("eta", NX)
-    d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else 3)
+    d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else N_SEQ)
     size = _Sparse(cfg, n).size if cfg.rti.qp_solver in SPARSE else lay.size
     mem = ca.MX.sym("mem", size)
-    D = ca.reshape(d_in, 3, n + 1) if oracle else _held(cfg, d_in, n + 1)
+    D = ca.reshape(d_in, 3, n + 1) if oracle else _predicted(cfg, d_in, n + 1)
     nxt = _next(cfg)
     z0 = eta / sc
 
@@ -509,8 +508,9 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     use_c = ctl.so is not None and path != "python"
     steps = profile.steps
     d_true = disturbance(profile, plant.drive)
+    # causal: the sequence estimates, row t from the measurements of steps 0..t only
     d_ctl = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) \
-        if oracle else d_true
+        if oracle else sequence_estimates(d_true, cfg)
     f_plant = closed_loop_function(plant)
     plant_so = codegen.compile_function(f_plant) if use_c else None
     if plant_so is not None:  # the plant in C too, so that Python's call overhead does not dominate the run
@@ -603,7 +603,7 @@ def _python_replay(ctl: RtiController, eta: np.ndarray, d_ctl: np.ndarray, mems:
 
 def run_mpc_rti(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
                 path: str = "auto", **_: Any) -> dict[str, np.ndarray]:
-    """Causal RTI NMPC (measured grid-voltage phasor held in its rotating frame); see :func:`mpc_rti_rollout`."""
+    """Causal RTI NMPC (grid voltage predicted from its estimated sequences); see :func:`mpc_rti_rollout`."""
     return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg, path=path)
 
 

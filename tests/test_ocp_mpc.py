@@ -48,7 +48,11 @@ def test_no_fault_mpc_is_the_base(name, mpc_cfg, eta0):
     assert np.abs(traj["eta"][:, 1] - base["eta"][:, 1]).max() < 1e-2  # volts
 
 
-def test_oracle_beats_the_causal_mpc_and_the_base(mpc_cfg, phase_loss):
+def test_the_causal_mpc_comes_near_the_oracle_and_beats_the_base(mpc_cfg, phase_loss):
     base, causal, oracle = (trajectory_metrics(phase_loss[k], mpc_cfg) for k in ("base", "mpc", "mpc-oracle"))
-    assert oracle["cost"] < causal["cost"] < 0.1 * base["cost"]
-    assert oracle["v_dc_min"] > causal["v_dc_min"] > base["v_dc_min"]
+    # the causal prediction (ocp.grid_predictor) knows the unbalanced grid from the second step of the fault
+    # on: the causal NMPC is within a few times the oracle's cost, both far below the base's
+    assert max(oracle["cost"], causal["cost"]) < 1e-3 * base["cost"]
+    assert causal["cost"] < 10.0 * oracle["cost"]
+    assert min(oracle["v_dc_min"], causal["v_dc_min"]) > base["v_dc_min"] + 100.0
+    assert abs(causal["v_dc_min"] - oracle["v_dc_min"]) < 5.0

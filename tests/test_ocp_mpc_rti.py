@@ -57,7 +57,7 @@ def test_timing_replays_leave_the_run_alone_and_only_lower_the_step_times(cfg, e
 
 def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
-    d = np.array([0.0, 3150.0, 0.0])
+    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])  # the sequence estimate of a balanced grid
     mem = ctl.init(eta0, d)
     u, _, ok = ctl.step(eta0, d, mem)
     assert float(ok[0]) == 1.0
@@ -92,7 +92,7 @@ def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
 
 def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
     """One step from the same guess: the uncondensed QP (hpipm) and the condensed one (daqp) agree."""
-    d = np.array([0.0, 0.4 * cfg.drive.V_g, 0.0])  # a deep symmetric sag: the QP has work to do
+    d = np.array([0.0, 0.4 * cfg.drive.V_g, 0.0, 0.0, 0.0])  # a deep symmetric sag: the QP has work to do
     us = []
     for solver in ("daqp", "hpipm"):
         ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False)), False)

@@ -1,0 +1,84 @@
+"""The causal grid-voltage predictor: exact on a fault of constant shape, better than the held vector, onsets."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from ocp.grid_predictor import (SequenceEstimator, held_sequences, predict, predicted_step, prediction_errors,
+                                sequence_estimates)
+from ocp.scenarios import Fault, Profile, disturbance, phase_drop
+
+N = 40
+
+
+@pytest.mark.parametrize("kind, depth", [("phase_c", 1.0), ("two_phase", 0.6), ("phase_a", 0.3), ("symmetric", 0.5)])
+def test_exact_on_a_constant_unbalanced_fault_after_a_quarter_period(cfg, kind, depth):
+    start, end = 300, 700
+    d = disturbance(phase_drop(900, start, end, depth, kind), cfg.drive)
+    q = cfg.drive.steps_per_period // 4
+    est = sequence_estimates(d, cfg)
+    for t in range(start + q, end - N):
+        assert np.abs(predict(est[t], N, cfg) - d[t:t + N]).max() <= 1e-9
+    if kind != "symmetric":  # an unbalanced fault has a negative sequence: the held vector misses it
+        assert np.hypot(est[start + q, 3], est[start + q, 4]) > 0.1 * cfg.drive.V_g * depth
+
+
+def test_its_error_is_below_the_held_vectors(cfg):
+    """Over the horizons that touch a fault (a horizon that reaches past a clearance nobody can foresee may
+    favour either prediction): the mean error far below the held vector's; both exact on a balanced grid."""
+    prof = Profile(1600, (Fault(300, 800, 0.7, "phase_b"), Fault(1000, 1300, 0.4, "two_phase")))
+    e = prediction_errors(disturbance(prof, cfg.drive), N, cfg)
+    touch = np.convolve(prof.fault_mask(), np.ones(N), "full")[N - 1:N - 1 + e["held"].size] > 0
+    assert e["sequences"][touch].mean() < 0.25 * e["held"][touch].mean()  # incl. the unknowable pre-onset steps
+    assert e["held"][~touch].max() <= 1e-9 and e["sequences"][~touch].max() <= 1e-9  # a balanced grid: both exact
+
+
+def test_onset_and_clearance(cfg):
+    """The event step predicts the held vector, the next ones fit the samples since the event (exact here);
+    a clearance back to the balanced grid is exact from its first step."""
+    start, end = 300, 500
+    d = disturbance(phase_drop(700, start, end, 1.0), cfg.drive)
+    est = SequenceEstimator(cfg)
+    out = []
+    for t, row in enumerate(d):
+        out.append(est.update(row))
+        if t == start:
+            assert est.since_event == 1
+            assert np.array_equal(out[-1], held_sequences(row))
+        if t == start + 1:
+            assert est.since_event == 2
+    out = np.array(out)
+    for t in list(range(start + 1, start + 25)) + list(range(end, end + 25)):
+        assert np.abs(predict(out[t], N, cfg) - d[t:t + N]).max() <= 1e-7
+    # the fit after an onset is closer than the held vector over the whole quarter period
+    e = prediction_errors(d, N, cfg)
+    q = cfg.drive.steps_per_period // 4
+    assert e["sequences"][start:start + q].mean() < 0.1 * e["held"][start:start + q].mean()
+
+
+def test_one_formula_for_numpy_and_casadi(cfg):
+    s = np.array([1.0e4, 2000.0, -500.0, 300.0, 700.0])
+    sym = ca.MX.sym("s", 5)
+    f = ca.Function("p", [sym], [ca.vertcat(*predicted_step(sym, 7, cfg))])
+    assert np.allclose(np.asarray(f(s)).ravel(), predict(s, 8, cfg)[7], rtol=0.0, atol=1e-9)
+
+
+def test_bad_settings_are_refused(cfg):
+    with pytest.raises(ValueError, match="min_fit"):
+        SequenceEstimator(cfg, min_fit=1)
+    with pytest.raises(ValueError, match="horizon n = 50"):
+        prediction_errors(np.zeros((30, 3)), 50, cfg)
+
+
+def test_the_report_table_puts_the_predictor_below_the_held_vector(cfg):
+    """The report's table (from the scenarios' disturbances alone): on an unbalanced family the sequences'
+    error is far below the held vector's, inside the fault exact; on the symmetric family both are exact there."""
+    from compare.report import _prediction_table
+    from compare.scenarios import family
+
+    recs = [{"scenario": sc.name, "family": fam} for fam in ("two_phase", "symmetric") for sc in family(cfg, fam)[:2]]
+    rows = {line.split("|")[1].strip(): [float(x) for x in line.split("|")[3:9]]
+            for line in _prediction_table(recs, cfg).splitlines()[2:]}
+    held, _, seq, _, held_in, seq_in = rows["two_phase"]
+    assert seq < 0.1 * held and held_in > 100.0 and seq_in < 1e-9
+    assert rows["symmetric"][4] < 1e-9 and rows["symmetric"][5] < 1e-9
