@@ -32,7 +32,9 @@ from ocp.scenarios import Profile, disturbance
 __all__ = ["Controller", "KINDS", "REGISTRY", "ROOT", "register", "get", "select", "one", "runner", "reference",
            "bound", "closed_loop", "availability", "run_base"]
 
-#: the repository root, against which ``depends`` and ``needs`` are resolved
+#: the folder that holds the packages (``ocp``, ``rpb``, ``compare``, ``afe``), against which ``depends`` and
+#: ``needs`` are resolved: the repository root in a checkout or an editable install, ``site-packages`` in an
+#: installed wheel (which holds every file a controller needs: ``pyproject.toml``'s package data)
 ROOT = Path(__file__).resolve().parent.parent
 #: what a controller is, by ``kind``
 KINDS = {
@@ -59,8 +61,9 @@ class Controller:
     options : runner keywords the command line may set (``--option NAME.KEY=VALUE``)
     depends : paths (files or folders, relative to the repository root) its results depend on;
         their contents enter the run key of ``afe compare``
-    needs : files (relative to the repository root) that must exist for it to run, e.g. a shipped
-        checkpoint; an option given on the command line whose value is a file replaces them
+    needs : files inside a package (``"package/path"``, relative to :data:`ROOT`) that must exist for
+        it to run, e.g. a shipped checkpoint; an option given on the command line whose value is a
+        file replaces them
     kind : one of :data:`KINDS`; exactly one controller is the ``"reference"`` and one the ``"bound"``
     plugs_into : for a plug-in added to a cascade other than the reference's, the registered
         controller that is that cascade alone (the "never worse" table compares with both)
@@ -90,6 +93,10 @@ class Controller:
             raise ValueError(f"controller {self.name!r}: kind = {self.kind!r} is invalid; valid: {', '.join(KINDS)}")
         if ":" not in self.runner and self.kind != "bound":
             raise ValueError(f"controller {self.name!r}: runner = {self.runner!r} must read 'module:function'")
+        for rel in self.needs:  # outside a package, an installed wheel would not hold it
+            if not (ROOT / rel.partition("/")[0] / "__init__.py").is_file():
+                raise ValueError(f"controller {self.name!r}: needs = {rel!r} must name a file inside a package, "
+                                 f"e.g. 'rpb/checkpoints/paper.safetensors'")
 
     @property
     def plot_style(self) -> dict[str, Any]:

@@ -126,6 +126,8 @@ def test_registry_errors_name_what_is_allowed(monkeypatch: pytest.MonkeyPatch) -
         registry.Controller("x", "a:b", "x", kind="boss")
     with pytest.raises(ValueError, match="kind = '' is invalid"):
         registry.Controller("x", "a:b", "x")
+    with pytest.raises(ValueError, match="needs = 'checkpoints/x.toml' must name a file inside a package"):
+        registry.Controller("x", "a:b", "x", kind="cascade", needs=("checkpoints/x.toml",))
     with pytest.raises(ValueError, match="cannot select controllers by 'role'; valid: kind, plugs_into"):
         registry.select(role="reference")
     with pytest.raises(ValueError, match=r"at most one controller with kind='plug-in', it holds \['rpb', 'rpb-robust'\]"):
