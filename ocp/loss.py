@@ -1,4 +1,4 @@
-"""The loss of the spec, in per unit, written once for every backend.
+"""The loss of ``docs/model.md``, in per unit, written once for every backend.
 
 ``l_t = alpha_nom (v_dc/v_ref - 1)^2 + alpha_v b(v_dc/v_ref) + alpha_i b(|i_g|/i_max)``
 with ``b(x) = relu(x - x_max)^2 + relu(x_min - x)^2``, the band

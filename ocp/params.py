@@ -1,6 +1,6 @@
 """Parameters of the benchmark: frozen dataclasses, the ``paper`` preset, TOML I/O.
 
-Every number of ``../shared/spec/drive-benchmark.md`` is a default here and
+Every number of the model (``docs/model.md``) is a default here and
 nowhere else. Each field carries a constraint in its metadata; violating it
 raises :class:`ConfigError` naming the field, the value and what is allowed.
 
@@ -56,8 +56,8 @@ def _f(default: Any, rule: str, doc: str = "") -> Any:
 
 _RULES = {
     "pos": (lambda v: v > 0, "> 0"),
-    "neg": (lambda v: v < 0, "< 0 (the gain rules of the spec give negative gains here)"),
-    "posgain": (lambda v: v > 0, "> 0 (the gain rules of the spec give positive gains here)"),
+    "neg": (lambda v: v < 0, "< 0 (the gain rules of docs/model.md give negative gains here)"),
+    "posgain": (lambda v: v > 0, "> 0 (the gain rules of docs/model.md give positive gains here)"),
     "nonneg": (lambda v: v >= 0, ">= 0"),
     "unit": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "any": (lambda v: True, "a finite number"),
@@ -194,7 +194,7 @@ class DriveParams(_Section):
 
 @dataclass(frozen=True)
 class ControllerParams(_Section):
-    """Gains and limits of the PI cascade (spec, 'Base controller')."""
+    """Gains and limits of the PI cascade (``docs/model.md``, 'The base controller')."""
 
     _section = "controller"
     K_Pw: float = _f(3.4779e4, "posgain", "speed P gain, N m s/rad")
@@ -218,7 +218,7 @@ class ControllerParams(_Section):
 
 @dataclass(frozen=True)
 class TuningTargets(_Section):
-    """Design targets of the gain rules of the spec (paper preset)."""
+    """Design targets of the gain rules of ``docs/model.md`` (paper preset)."""
 
     _section = "tuning"
     current_bw: float = _f(2 * math.pi * 130.0, "pos", "current-loop bandwidth w_d, rad/s")
@@ -232,7 +232,7 @@ class TuningTargets(_Section):
 
 @dataclass(frozen=True)
 class LossParams(_Section):
-    """Weights of the training / OCP loss (spec, 'Loss'), per unit."""
+    """Weights of the training / OCP loss (``docs/model.md``, 'The loss'), per unit."""
 
     _section = "loss"
     alpha_nom: float = _f(1.0, "nonneg", "weight of (v_dc - v_ref)^2, per unit")
@@ -242,7 +242,7 @@ class LossParams(_Section):
 
 @dataclass(frozen=True)
 class ScenarioParams(_Section):
-    """The paper's fault sets and test profile (spec, 'Scenarios of the paper')."""
+    """The paper's fault sets and test profile (``docs/model.md``, 'Faults and profiles')."""
 
     _section = "scenarios"
     n_train: int = _f(300, "posint", "faults in the training set")

@@ -1,10 +1,10 @@
-"""The base controller of the spec: speed, DC-link and dq-current PI cascade.
+"""The base controller of ``docs/model.md``: speed, DC-link and dq-current PI cascade.
 
 Written once against :class:`ocp.backends.Ops`; every argument is a backend
 scalar (CasADi SX, torch ``(batch,)`` tensor or numpy array). The choices where
-the spec leaves room:
+the paper leaves room:
 
-- the speed PI uses the updated integrator ``xi_w+`` (as the spec writes);
+- the speed PI uses the updated integrator ``xi_w+`` (as the model writes it);
   the current PI and ``P* = i_dc v_ref`` use the values at step t;
 - ``P_max/|w|`` uses ``max(|w|, w_eps)`` so that a standstill gives no 0/0;
 - norms are ``sqrt(max(x^2 + y^2, TINY))`` and the norm limits are written

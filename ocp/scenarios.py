@@ -216,7 +216,7 @@ def parse_profile(spec: str, cfg: Config, steps: int | None = None) -> Profile:
     :data:`FAULT_KINDS` and LOAD the load outside the fault per unit of
     ``tau_max`` (default: nominal; the profile starts in that load's steady
     state); ``load:START:END:FRACTION`` (a load-torque step). ``steps`` sets
-    the horizon where the spec has none (default: ``scenarios.horizon``).
+    the horizon where the profile has none (default: ``scenarios.horizon``).
     """
     parts = spec.split(":")
     horizon = steps if steps is not None else cfg.scenarios.horizon

@@ -1,4 +1,4 @@
-"""Gain rules of the spec and loop analysis of the PI cascade with python-control.
+"""Gain rules of ``docs/model.md`` and loop analysis of the PI cascade with python-control.
 
 Each loop (current, DC link, speed) is analysed two ways, both discrete at h:
 
@@ -65,7 +65,7 @@ LOOP_STATES = {"current": ("i_d", "i_q", "xi_d", "xi_q"),
 # ---------------------------------------------------------------- gain rules
 
 def gains_from_targets(targets: TuningTargets, drive: DriveParams, base: ControllerParams) -> ControllerParams:
-    """The gain rules of the spec table ('Base controller').
+    """The gain rules of the table of ``docs/model.md`` ('The base controller').
 
     Parameters
     ----------

@@ -27,7 +27,7 @@ def test_steady_state_at_full_load(cfg, eta0):
     q = v[:, 1] * i[:, 0] - v[:, 0] * i[:, 1]
     s = np.hypot(*v.T) * np.hypot(*i.T)
     assert np.all(np.abs(q) < 0.01 * s)
-    # near the spec's operating point
+    # near the operating point of docs/model.md
     assert abs(np.hypot(eta0[2], eta0[3]) - 1778) < 5
     assert abs(eta0[5] - 1120) < 5
 

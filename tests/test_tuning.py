@@ -33,7 +33,7 @@ def report(preset: Config) -> dict:
 def test_gain_rules_reproduce_preset(preset: Config) -> None:
     c = gains_from_targets(preset.tuning, preset.drive, preset.controller)
     for name in GAINS:
-        # the spec prints the clamp as 11.89, four digits (the rule gives 11.8877)
+        # docs/model.md prints the clamp as 11.89, four digits (the rule gives 11.8877)
         rel = 5e-4 if name == "xi_i_max" else 1e-4
         assert getattr(c, name) == pytest.approx(getattr(preset.controller, name), rel=rel), name
 
