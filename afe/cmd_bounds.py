@@ -6,7 +6,7 @@ import argparse
 import os
 import sys
 
-from afe.common import add_common, config_from, output_dir, print_json
+from afe.common import MAX_STEPS, add_common, bounded_int, config_from, max_workers, out_dir, print_json, seconds
 from ocp.atomic import atomic_write
 from ocp.bounds import bound_profiles, default_cache, timing_summary
 from ocp.executor import WORKER_TIMEOUT
@@ -29,13 +29,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     what.add_argument("--set", choices=SETS, default="heldout", help="fault set (default heldout)")
     what.add_argument("--profile", action="append", metavar="SPEC",
                       help="a profile as in afe simulate --profile (repeatable) instead of a set")
-    p.add_argument("--steps", type=int, help="horizon for --profile given by events (default scenarios.horizon)")
+    p.add_argument("--steps", type=bounded_int(1, MAX_STEPS),
+                   help=f"horizon for --profile given by events (default scenarios.horizon; at most {MAX_STEPS})")
     p.add_argument("--limit", type=int, metavar="N", help="only the first N faults of the set")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                   help="local worker processes (default: CPU count)")
+    p.add_argument("--workers", type=bounded_int(1, max_workers, " (4 per CPU)"), default=os.cpu_count() or 1,
+                   help="local worker processes, at most 4 per CPU and used up to the number of faults "
+                        "(default: CPU count)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="Dask scheduler address, e.g. tcp://host:8786 "
                                                           "(workers: dask worker --nthreads 1)")
-    p.add_argument("--worker-timeout", type=float, default=WORKER_TIMEOUT, metavar="S",
+    p.add_argument("--worker-timeout", type=seconds, default=WORKER_TIMEOUT, metavar="S",
                    help=f"with --scheduler: seconds to wait while no worker is connected before the faults left "
                         f"are reported as not run (default {WORKER_TIMEOUT:g})")
     p.add_argument("--resume", action="store_true",
@@ -58,10 +60,8 @@ def _profiles(args: argparse.Namespace, cfg: Config) -> tuple[str, list[Profile]
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from(args)
-    if args.workers < 1:
-        raise ValueError(f"--workers {args.workers} is invalid: must be >= 1")
     label, profiles = _profiles(args, cfg)
-    out = output_dir(args.out)
+    out = out_dir(args)
     records = bound_profiles(cfg, profiles, workers=args.workers, scheduler=args.scheduler, cache=out,
                              force=args.force, retry_failed=args.resume, worker_timeout=args.worker_timeout)
     failures = [{"name": r["name"], "status": r["status"], "retries": r.get("retries", [])}
@@ -73,8 +73,9 @@ def run(args: argparse.Namespace) -> int:
     atomic_write(summary_path, lambda tmp: tmp.write_text(dumps({"summary": summary, "records": records}, indent=1)))
     if args.json:
         print_json({"summary": summary, "failures": failures,
-                    "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]})
-        return _lost_exit(records)
+                    "bounds": [{**{k: r.get(k) for k in FIELDS}, "metrics": r.get("metrics")} for r in records]},
+                   args)
+        return _exit(records)
     print(f"{'fault':>14s} {'status':>24s} {'it':>4s} {'time s':>7s} {'bound':>10s} {'base':>10s} "
           f"{'v_dc min':>9s} {'base min':>9s} {'outside s':>9s}")
     for r in records:
@@ -89,14 +90,22 @@ def run(args: argparse.Namespace) -> int:
         print(f"failed: {f['name']}: {f['status']}" + (f" (retried {tried})" if tried else "")
               + "; afe bounds --resume solves it again")
     print(f"wrote {summary_path}")
-    return _lost_exit(records)
+    return _exit(records)
 
 
-def _lost_exit(records: list[dict]) -> int:
-    """1 (naming them) when faults were not run because their workers were lost, else 0."""
+def _names(names: list[str]) -> str:
+    return f"{', '.join(names[:5])}{', ...' if len(names) > 5 else ''}"
+
+
+def _exit(records: list[dict]) -> int:
+    """1 when a fault has no bound (its solve failed, or its worker was lost; named on stderr), else 0:
+    as ``afe compare`` exits 1 when a run failed."""
     lost = [r["name"] for r in records if r.get("lost")]
+    failed = [r["name"] for r in records if not r["success"] and not r.get("lost")]
     if lost:
-        print(f"afe bounds: {len(lost)} faults not run ({', '.join(lost[:5])}{', ...' if len(lost) > 5 else ''}); "
-              "the others are kept; run again to compute them", file=sys.stderr)
-        return 1
-    return 0
+        print(f"afe bounds: {len(lost)} faults not run ({_names(lost)}); the others are kept; run again to "
+              "compute them", file=sys.stderr)
+    if failed:
+        print(f"afe bounds: {len(failed)} of {len(records)} solves failed ({_names(failed)}); the others are "
+              "kept; afe bounds --resume solves them again", file=sys.stderr)
+    return 1 if lost or failed else 0

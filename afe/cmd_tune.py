@@ -10,7 +10,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from afe.common import add_common, config_from, output_dir, print_json, refuse_overwrite
+from afe.common import MAX_ITERATIONS, add_common, bounded_int, config_from, out_dir, output_dir, print_json, refuse_overwrite
 from ocp import jsonio
 from ocp.atomic import atomic_write
 from ocp.params import dumps_config, load_config, save_config
@@ -43,7 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--feedforward", action="store_true",
                    help="with --optimize: also tune the load-power feedforward gain controller.K_ff (from 1)")
     d = OptimizeSettings()
-    p.add_argument("--iterations", type=int, default=d.iterations, help=f"--optimize: Adam steps ({d.iterations})")
+    p.add_argument("--iterations", type=bounded_int(1, MAX_ITERATIONS), default=d.iterations,
+                   help=f"--optimize: Adam steps ({d.iterations}; at most {MAX_ITERATIONS})")
     p.add_argument("--faults", type=int, default=d.n_faults,
                    help=f"--optimize: training faults in the objective ({d.n_faults})")
     p.add_argument("--seed", type=int, default=d.seed, help=f"--optimize: seed of the fault subset ({d.seed})")
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
         targets = targets_from_specs(cfg.tuning, args.bandwidth, args.damping)
         cfg = cfg.replace(tuning=targets, controller=gains_from_targets(targets, cfg.drive, cfg.controller))
     plots = [] if args.check or args.no_plots else [Path(args.out) / name for name in _PLOTS]
-    out = output_dir(args.out) if plots else Path(args.out)
+    out = out_dir(args) if plots else Path(args.out)
     if args.write:
         output_dir(Path(args.write).parent, "--write's folder")
     refuse_overwrite(plots + ([Path(args.write)] if args.write else []), args.force)
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     if args.write:
         written.append(save_config(cfg, args.write, sections=["controller", "tuning"], overwrite=args.force))
     if args.json:
-        print_json(report)
+        print_json(report, args)
     else:
         print(format_report(report))
         for path in written:
@@ -158,7 +159,7 @@ def run_optimize(args: argparse.Namespace) -> int:
     if args.check or args.bandwidth or args.damping or args.write:
         raise ValueError("--optimize combines with none of --check, --bandwidth, --damping, --write")
     cfg = config_from(args)
-    out = output_dir(args.out)
+    out = out_dir(args)
     gains_path, summary_path = out / "gains.toml", out / "summary.json"
     refuse_overwrite([gains_path, summary_path], args.force)
     settings = OptimizeSettings(iterations=args.iterations, n_faults=args.faults, seed=args.seed,
@@ -202,7 +203,7 @@ def run_optimize(args: argparse.Namespace) -> int:
     atomic_write(gains_path, lambda tmp: tmp.write_text(header + dumps_config(tuned, ["controller"])))
     atomic_write(summary_path, lambda tmp: tmp.write_text(jsonio.dumps(summary, indent=1)))
     if args.json:
-        print_json(summary)
+        print_json(summary, args)
     else:
         print(format_optimize(summary))
         print(f"wrote {gains_path}\nwrote {summary_path}")

@@ -133,6 +133,8 @@ def _indices(spec: str, n: int) -> list[int]:
     for part in spec.split(","):
         lo, _, hi = part.partition("-")
         a, b = int(lo), int(hi) if hi else int(lo)
+        if a > b:
+            raise ConfigError(f"scenario indices {part!r} are reversed: write {b}-{a}")
         if not 0 <= a <= b < n:
             raise ConfigError(f"scenario indices {part!r} are outside 0..{n - 1}")
         idx.extend(range(a, b + 1))

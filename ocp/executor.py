@@ -7,8 +7,9 @@ What every caller (:mod:`ocp.bounds`, :mod:`compare.suite`) gets from :func:`run
 - a task that gave no result through no fault of its own (its worker process died, Dask's
   ``KilledWorker``, no Dask worker for ``worker_timeout`` s) as :class:`Lost`, never as an
   exception that throws the other tasks' results away;
-- Ctrl-C (``KeyboardInterrupt``) stops the workers and propagates. Local workers ignore SIGINT (the
-  parent stops them) and exit when the parent dies, even by SIGKILL (``PR_SET_PDEATHSIG`` on Linux,
+- Ctrl-C (``KeyboardInterrupt``, or :class:`Terminated` for SIGTERM under :func:`sigterm_as_interrupt`)
+  stops the workers and propagates. Local workers ignore SIGINT (the parent stops them) and exit
+  when the parent dies, even by SIGKILL (:func:`die_with_parent`: ``PR_SET_PDEATHSIG`` on Linux,
   and a watchdog on the parent's pid);
 - an unreachable scheduler raises :class:`ExecutorError` naming the address within
   ``connect_timeout`` s.
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import ctypes
+import math
 import multiprocessing
 import os
 import signal
@@ -33,7 +35,8 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Sequence
 
-__all__ = ["CONNECT_TIMEOUT", "WORKER_TIMEOUT", "ExecutorError", "Lost", "interrupt_guard", "run_tasks"]
+__all__ = ["CONNECT_TIMEOUT", "WORKER_TIMEOUT", "ExecutorError", "WorkFailed", "Terminated", "Lost",
+           "interrupt_guard", "sigterm_as_interrupt", "die_with_parent", "run_tasks"]
 
 #: seconds to reach a Dask scheduler before giving up
 CONNECT_TIMEOUT = 5.0
@@ -48,6 +51,33 @@ class ExecutorError(RuntimeError):
     """The workers cannot be reached (e.g. no Dask scheduler at the address)."""
 
 
+class WorkFailed(RuntimeError):
+    """The work failed through no fault of the input (a worker process died): ``afe`` exits 1."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised like Ctrl-C by :func:`sigterm_as_interrupt` (``afe`` exits 143)."""
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated
+
+
+@contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """In the block, SIGTERM raises :class:`Terminated` (a ``KeyboardInterrupt``), so that a terminated
+    command stops as an interrupted one does, keeping what was finished. Main thread only (elsewhere
+    it does nothing)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @dataclass(frozen=True)
 class Lost:
     """A task that gave no result, and why (e.g. ``KilledWorker: ...``, ``not run: ...``)."""
@@ -57,30 +87,35 @@ class Lost:
 
 @contextmanager
 def interrupt_guard() -> Iterator[None]:
-    """Raise ``KeyboardInterrupt`` after the block when SIGINT arrived during it, even if the block
-    swallowed the interrupt.
+    """Raise the interrupt after the block when SIGINT (or SIGTERM under :func:`sigterm_as_interrupt`)
+    arrived during it, even if the block swallowed the exception.
 
-    Active in the main thread while Python's default SIGINT handler is installed (elsewhere, e.g.
-    in a worker that ignores SIGINT, it does nothing). The handler still raises at once, so a C
-    extension that polls for signals (CasADi's Ipopt) stops early.
+    Active in the main thread for the signals whose handler raises (Python's default SIGINT handler,
+    :func:`sigterm_as_interrupt`'s); elsewhere, e.g. in a worker that ignores them, it does nothing.
+    The handler still raises at once, so a C extension that polls for signals (CasADi's Ipopt) stops
+    early.
     """
-    if threading.current_thread() is not threading.main_thread() \
-            or signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+    raising = (signal.default_int_handler, _raise_terminated)
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    previous = {s: h for s, h in previous.items() if h in raising}
     hit: list[int] = []
 
     def handler(signum: int, frame: Any) -> None:
         hit.append(signum)
-        signal.default_int_handler(signum, frame)
+        previous[signum](signum, frame)
 
-    signal.signal(signal.SIGINT, handler)
+    for s in previous:
+        signal.signal(s, handler)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
+        for s, h in previous.items():
+            signal.signal(s, h)
     if hit:
-        raise KeyboardInterrupt
+        previous[hit[0]](hit[0], None)
 
 
 def _watch_parent(parent: int) -> None:
@@ -89,8 +124,10 @@ def _watch_parent(parent: int) -> None:
     os._exit(1)
 
 
-def _worker_init(parent: int) -> None:
-    """In each local worker: leave Ctrl-C to the parent, and exit when the parent dies."""
+def die_with_parent(parent: int) -> None:
+    """In a child process: leave Ctrl-C to the parent ``parent`` (which stops its children), and exit when
+    the parent dies, however it dies: the kernel's ``PR_SET_PDEATHSIG`` (SIGKILL) on Linux, and a watchdog
+    thread on the parent's pid everywhere (it runs whenever the child's Python code gives up the GIL)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         try:  # the kernel kills this process when the thread that started it ends
@@ -99,7 +136,6 @@ def _worker_init(parent: int) -> None:
             pass
     if os.getppid() != parent:  # the parent died before the prctl
         os._exit(1)
-    # portable fallback; it runs when the worker's Python code gives up the GIL
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="parent-watchdog").start()
 
 
@@ -125,8 +161,11 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, workers: int = 
     note : where progress messages go (stderr; a tqdm bar's ``write``)
 
     An exception that ``fn`` raises propagates (callers record their own failures). Use the
-    generator in a ``with contextlib.closing(...)`` block: closing it stops the workers.
+    generator in a ``with contextlib.closing(...)`` block: closing it stops the workers. A
+    ``worker_timeout`` that is not a finite number > 0 raises ValueError before anything runs.
     """
+    if not (isinstance(worker_timeout, (int, float)) and math.isfinite(worker_timeout) and worker_timeout > 0):
+        raise ValueError(f"worker_timeout = {worker_timeout!r} is invalid: must be a finite number of seconds > 0")
     if not tasks:
         return
     if scheduler is not None:
@@ -141,7 +180,7 @@ def run_tasks(fn: Callable[..., Any], tasks: Sequence[tuple], *, workers: int = 
 def _processes(fn: Callable[..., Any], tasks: Sequence[tuple], workers: int) -> Iterator[tuple[int, Any]]:
     # spawn, not fork: a fresh interpreter per worker, safe next to torch, OpenMP and tqdm's threads
     pool = cf.ProcessPoolExecutor(min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_worker_init, initargs=(os.getpid(),))
+                                  initializer=die_with_parent, initargs=(os.getpid(),))
     finished = False
     try:
         futures = {pool.submit(fn, *args): i for i, args in enumerate(tasks)}

@@ -523,7 +523,7 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # a binary file is not UTF-8 text
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
     try:
         return Config.from_dict(data)

@@ -19,6 +19,7 @@ included) at each step of the trajectory, as rPB's runner times its controller.
 from __future__ import annotations
 
 import time
+import tomllib
 from dataclasses import replace
 from functools import lru_cache
 from pathlib import Path
@@ -29,12 +30,12 @@ import numpy as np
 
 from .backends import CASADI
 from .closed_loop import simulate
-from .params import Config, ControllerParams, load_config
+from .params import Config, ConfigError, ControllerParams, load_config
 from .pi_cascade import pi_cascade
 from .scenarios import Profile, disturbance
 from .steady_state import initial_state
 
-__all__ = ["TUNED", "TUNED_FF", "gains_file", "cascade_function", "step_times", "run_with", "run_pi_tuned",
+__all__ = ["TUNED", "TUNED_FF", "GAIN_SECTIONS", "gains_file", "cascade_function", "step_times", "run_with", "run_pi_tuned",
            "run_pi_ff", "run_pi_tuned_ff"]
 
 _CHECKPOINTS = Path(__file__).resolve().parent.parent / "rpb" / "checkpoints"
@@ -44,9 +45,29 @@ TUNED = _CHECKPOINTS / "pi-tuned.toml"
 TUNED_FF = _CHECKPOINTS / "pi-tuned-ff.toml"
 
 
+#: the sections a gain file may hold: its gains, and the design targets ``afe tune --write`` puts beside them
+GAIN_SECTIONS = ("controller", "tuning")
+
+
 def gains_file(path: str | Path) -> ControllerParams:
-    """The controller section of a TOML gain file (the other keys of the section at the preset's values)."""
-    return load_config(path).controller
+    """The controller section of a TOML gain file (the other keys of the section at the preset's values).
+
+    Raises ConfigError naming the file when it has no ``[controller]`` section (it would run the
+    paper's gains under another name) or holds a section other than :data:`GAIN_SECTIONS`, e.g.
+    ``[drive]``: a gain file sets the cascade's gains only; the drive is the run's (``--config``).
+    """
+    gains = load_config(path).controller  # refuses a missing, unreadable or invalid file, naming it
+    sections = tomllib.loads(Path(path).read_text())
+    if "controller" not in sections:
+        raise ConfigError(f"gain file {path} has no [controller] section: it would run the paper's gains (a gain "
+                          f"file holds them under [controller], as afe tune --optimize writes it)")
+    other = [s for s in sections if s not in GAIN_SECTIONS]
+    if other:
+        raise ConfigError(f"gain file {path} has the section{'s' if len(other) > 1 else ''} "
+                          f"{', '.join(f'[{s}]' for s in other)}, which a gain file does not set (only "
+                          f"{', '.join(f'[{s}]' for s in GAIN_SECTIONS)}); the drive and the rest are the run's "
+                          f"configuration (--config)")
+    return gains
 
 
 @lru_cache(maxsize=16)

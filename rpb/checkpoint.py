@@ -30,11 +30,18 @@ from ocp.params import Config, ConfigError, config_hash
 
 from .imc import N_MLP_IN, N_REN_IN, RpbModel
 
-__all__ = ["FORMAT", "MODEL_SECTIONS", "Checkpoint", "dims", "save", "load", "load_model", "load_controller"]
+__all__ = ["FORMAT", "MODEL_SECTIONS", "DTYPES", "STATE_INFO", "Checkpoint", "dims", "save", "load", "load_model",
+           "load_controller", "check_training_state", "differences"]
 
 FORMAT = "afe-rpb-checkpoint/1"
 #: the sections a trained controller depends on
 MODEL_SECTIONS = ("drive", "controller", "loss", "rpb")
+#: the dtypes allowed per group of tensors: weights and Adam moments are floating point (the model is
+#: trained in float32 and evaluated in float64); the shuffling generator's state is bytes
+DTYPES = {"model": (torch.float32, torch.float64), "optim": (torch.float32, torch.float64), "rng": (torch.uint8,)}
+#: the facts of a training state's ``info`` that ``afe train --resume`` reads, with their JSON types
+STATE_INFO = {"epoch": int, "best_val": (int, float), "best_epoch": int, "history": list, "seconds": (int, float),
+              "param_groups": str, "resume_key": str, "schedule_epochs": int}
 
 
 def dims(cfg: Config) -> dict[str, int]:
@@ -77,6 +84,8 @@ def save(path: str | Path, cfg: Config, model: RpbModel, info: dict[str, Any] | 
         "train_seed": str(cfg.train.seed),
         "scenario_seed": str(cfg.scenarios.train_seed),
         "info": json.dumps(info or {}),
+        # every section, so that a refused resume can name the field that differs (``differences``)
+        "run_config": json.dumps(cfg.to_dict(), sort_keys=True),
     }
     return atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
@@ -116,6 +125,15 @@ def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIO
         info = json.loads(meta.get("info", "{}"))
     except (KeyError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} has corrupt metadata: {exc}") from None
+    if not (isinstance(stored_dims, dict) and isinstance(stored_cfg, dict) and isinstance(info, dict)
+            and all(isinstance(v, dict) for v in stored_cfg.values())):
+        raise ValueError(f"checkpoint {path} has corrupt metadata: dims, config and info must be JSON objects "
+                         "(config: of sections)")
+    for name, t in tensors.items():
+        allowed = DTYPES.get(name.partition(".")[0])
+        if allowed is not None and t.dtype not in allowed:
+            raise ValueError(f"checkpoint {path}: tensor {name} has dtype {str(t.dtype).removeprefix('torch.')}, "
+                             f"allowed: {', '.join(str(d).removeprefix('torch.') for d in allowed)}")
     want = dims(cfg)
     bad = [f"{k}: {stored_dims.get(k)} in the checkpoint, {v} in the config" for k, v in want.items()
            if stored_dims.get(k) != v]
@@ -138,9 +156,23 @@ def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_
     model = RpbModel(cfg, seed=0)
     state = ckpt.group("model")
     expected = model.state_dict()
+    _check_model(ckpt, model)
+    model.load_state_dict({k: state[k].to(torch.float64) for k in expected})
+    return model
+
+
+def _check_model(ckpt: Checkpoint, model: RpbModel) -> None:
+    """Refuse (ValueError naming the file and the tensor) model tensors missing, unexpected, of another
+    shape, or not finite."""
+    state = ckpt.group("model")
+    expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     if missing:
-        raise ValueError(f"checkpoint {ckpt.path} lacks the tensors {', '.join(missing)}")
+        raise ValueError(f"checkpoint {ckpt.path} lacks the tensors {', '.join('model.' + k for k in missing)}")
+    extra = sorted(set(state) - set(expected))
+    if extra:
+        raise ValueError(f"checkpoint {ckpt.path} has tensors the model does not have: "
+                         f"{', '.join('model.' + k for k in extra)}")
     for k, v in expected.items():
         if tuple(state[k].shape) != tuple(v.shape):
             raise ValueError(f"checkpoint {ckpt.path}: tensor {k} has shape {tuple(state[k].shape)}, "
@@ -149,8 +181,43 @@ def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_
     if bad:
         raise ValueError(f"checkpoint {ckpt.path}: the tensors {', '.join(bad)} have non-finite values (NaN or "
                          "infinity); it cannot be used")
-    model.load_state_dict({k: state[k].to(torch.float64) for k in expected})
-    return model
+
+
+def check_training_state(path: str | Path, cfg: Config) -> Checkpoint:
+    """A training state (``last.safetensors``) checked as :func:`load` does, and for what a resume reads:
+    the model's tensors (:func:`load_model`'s checks), the facts of :data:`STATE_INFO`, the shuffling
+    generator's state and an Adam state (``exp_avg``, ``exp_avg_sq`` of each parameter's shape, ``step``)
+    for every parameter. Raises ValueError naming the file and what is missing or wrong."""
+    ckpt = load(path, cfg)
+    model = RpbModel(cfg, seed=0)
+    _check_model(ckpt, model)
+    info = ckpt.meta["info"]
+    for key, kind in STATE_INFO.items():
+        if key not in info:
+            raise ValueError(f"checkpoint {ckpt.path} is not a training state: its info lacks {key!r}")
+        if isinstance(info[key], bool) or not isinstance(info[key], kind):
+            raise ValueError(f"checkpoint {ckpt.path}: info {key!r} = {info[key]!r} has the wrong type")
+    if "rng.shuffle" not in ckpt.tensors:
+        raise ValueError(f"checkpoint {ckpt.path} is not a training state: it lacks the tensor rng.shuffle")
+    try:
+        groups = json.loads(info["param_groups"])
+        indices = [int(i) for g in groups for i in g["params"]]
+    except (ValueError, TypeError, KeyError) as exc:
+        raise ValueError(f"checkpoint {ckpt.path} has corrupt metadata: param_groups: {exc}") from None
+    params = list(model.parameters())
+    if sorted(indices) != list(range(len(params))):
+        raise ValueError(f"checkpoint {ckpt.path}: its optimizer holds parameters {sorted(indices)}, the model has "
+                         f"{len(params)}")
+    optim = ckpt.group("optim")
+    for i, p in enumerate(params):
+        for key, shape in (("exp_avg", p.shape), ("exp_avg_sq", p.shape), ("step", None)):
+            t = optim.get(f"{i}.{key}")
+            if t is None:
+                raise ValueError(f"checkpoint {ckpt.path} lacks the tensor optim.{i}.{key}")
+            if shape is not None and t.shape != shape:
+                raise ValueError(f"checkpoint {ckpt.path}: tensor optim.{i}.{key} has shape {tuple(t.shape)}, "
+                                 f"the model needs {tuple(shape)}")
+    return ckpt
 
 
 def load_controller(path: str | Path, cfg: Config) -> tuple[RpbModel, Config]:
@@ -168,6 +235,28 @@ def load_controller(path: str | Path, cfg: Config) -> tuple[RpbModel, Config]:
         stored = json.loads(meta["config"])
     except (KeyError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} has corrupt metadata: {exc}") from None
-    own_sections = Config.from_dict({k: stored.get(k, {}) for k in ("rpb", "controller")})
+    if not isinstance(stored, dict):
+        raise ValueError(f"checkpoint {path} has corrupt metadata: config is not a JSON object")
+    try:
+        own_sections = Config.from_dict({k: stored.get(k, {}) for k in ("rpb", "controller")})
+    except (ConfigError, TypeError) as exc:
+        raise ConfigError(f"checkpoint {path}: its stored configuration is invalid: {exc}") from None
     own = cfg.replace(rpb=own_sections.rpb, controller=own_sections.controller)
     return load_model(path, own, ("drive", "controller", "rpb")), own
+
+
+def differences(ckpt: Checkpoint, cfg: Config, sections: tuple[str, ...], ignore: tuple[str, ...] = ()) -> list[str]:
+    """``"section.key = a in the checkpoint, b in the config"`` for every field of ``sections`` (but
+    ``ignore``, as ``"train.epochs"``) where the configuration the checkpoint was written with differs
+    from ``cfg``; empty when equal, or when the checkpoint predates its ``run_config`` record."""
+    try:
+        stored = json.loads(ckpt.meta.get("run_config", "{}"))
+    except ValueError as exc:
+        raise ValueError(f"checkpoint {ckpt.path} has corrupt metadata: run_config: {exc}") from None
+    if not isinstance(stored, dict) or not stored:
+        return []
+    defaults = Config().to_dict()
+    current = {k: v for k, v in cfg.to_dict().items() if k in sections}
+    old = {k: {**defaults.get(k, {}), **(v if isinstance(v, dict) else {})} for k, v in stored.items()
+           if k in sections}
+    return [d for d in _diff(old, current) if d.split(" = ")[0] not in ignore]

@@ -19,8 +19,11 @@ Two ways to start one, both with the gloo backend (CPU):
 from __future__ import annotations
 
 import importlib
+import multiprocessing.connection
 import os
+import signal
 import socket
+import sys
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
@@ -28,6 +31,8 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch import Tensor
+
+from ocp.executor import WorkFailed, die_with_parent
 
 __all__ = ["Group", "SINGLE", "from_env", "spawn"]
 
@@ -84,34 +89,78 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _child(rank: int, world: int, port: int, errors: Any, fn: Callable[..., Any], args: tuple,
+def _child(rank: int, world: int, port: int, parent: int, errors: Any, fn: Callable[..., Any], args: tuple,
            kwargs: dict) -> None:
+    die_with_parent(parent)  # Ctrl-C is the parent's; no child outlives it, whatever signal ends it
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank))
-    dist.init_process_group("gloo", init_method="env://", rank=rank, world_size=world)
     try:
-        fn(Group(rank, world), *args, **kwargs)
-    except ValueError as exc:  # ConfigError, DivergedError: the parent raises it again with its message
+        dist.init_process_group("gloo", init_method="env://", rank=rank, world_size=world)
+        try:
+            fn(Group(rank, world), *args, **kwargs)
+        finally:
+            dist.destroy_process_group()
+    except Exception as exc:  # noqa: BLE001 - reported by the parent in one line, not as a traceback here
         errors.put((rank, type(exc).__module__, type(exc).__name__, str(exc)))
-        raise
-    finally:
-        dist.destroy_process_group()
+        sys.exit(1)
 
 
 def spawn(fn: Callable[..., Any], nproc: int, *args: Any, **kwargs: Any) -> None:
     """Run ``fn(group, *args, **kwargs)`` in ``nproc`` new processes on this machine (spawned, gloo).
 
-    A ValueError raised in a process (a diverged loss, a config that does not match) is raised here
-    again, the same type with the same message; anything else as the ``ProcessRaisedException`` of
-    :func:`torch.multiprocessing.spawn`.
+    The processes die with this one, whatever ends it (:func:`ocp.executor.die_with_parent`); when
+    this one is interrupted (Ctrl-C, SIGTERM) or one of them ends without finishing, the others are
+    killed. A ValueError raised in a process (a diverged loss, a config that does not match) is raised
+    here again, the same type with the same message; any other failure (a process killed by a signal,
+    another exception) as :class:`ocp.executor.WorkFailed` in one line naming the process.
     """
     ctx = mp.get_context("spawn")
     errors = ctx.SimpleQueue()
+    port = _free_port()
+    procs = [ctx.Process(target=_child, args=(rank, nproc, port, os.getpid(), errors, fn, args, kwargs),
+                         name=f"afe-train-{rank}") for rank in range(nproc)]
+    ours: set[int] = set()  # the ranks this process killed (not the cause of a failure)
     try:
-        mp.spawn(_child, args=(nproc, _free_port(), errors, fn, args, kwargs), nprocs=nproc, join=True)
-    except mp.ProcessRaisedException:
-        if errors.empty():
-            raise
-        _, module, name, msg = errors.get()
-        cls = getattr(importlib.import_module(module), name, ValueError)
-        raise cls(msg) from None
+        for p in procs:
+            p.start()
+        while any(p.exitcode is None for p in procs) and all(p.exitcode in (None, 0) for p in procs):
+            multiprocessing.connection.wait([p.sentinel for p in procs if p.exitcode is None])
+            for p in procs:
+                p.join(0)
+    finally:
+        for rank, p in enumerate(procs):
+            if p.pid is not None and p.exitcode is None:
+                ours.add(rank)
+                p.kill()
+        for p in procs:
+            if p.pid is not None:
+                p.join()
+    _raise_failure(procs, ours, errors)
+
+
+def _raise_failure(procs: list[Any], ours: set[int], errors: Any) -> None:
+    """Raise what ended the group early, if anything: a process killed by a signal (not by us), else a
+    ValueError of a process (again), else another exception or exit code (:class:`WorkFailed`)."""
+    n = len(procs)
+    reported = []
+    while not errors.empty():
+        reported.append(errors.get())
+    for rank, p in enumerate(procs):
+        if rank not in ours and p.exitcode is not None and p.exitcode < 0:
+            try:
+                name = signal.Signals(-p.exitcode).name
+            except ValueError:
+                name = f"signal {-p.exitcode}"
+            raise WorkFailed(f"training process {rank} of {n} was killed ({name}); the others were stopped; the "
+                             "last checkpoint (last.safetensors) is kept: afe train --resume continues from it")
+    for rank, module, name, msg in sorted(reported, key=lambda r: r[0]):
+        cls = getattr(importlib.import_module(module), name, None)
+        if isinstance(cls, type) and issubclass(cls, ValueError):
+            raise cls(msg)
+    if reported:
+        rank, _, name, msg = reported[0]
+        first = msg.splitlines()[0] if msg else ""
+        raise WorkFailed(f"training process {rank} of {n} failed: {name}: {first}")
+    failed = [(rank, p.exitcode) for rank, p in enumerate(procs) if rank not in ours and p.exitcode]
+    if failed:
+        raise WorkFailed(f"training process {failed[0][0]} of {n} exited with code {failed[0][1]}")
