@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import sys
+from typing import Any
 
 import numpy as np
 
 from afe.common import MAX_STEPS, add_common, bounded_int, config_from, out_dir, print_json, refuse_overwrite, save_npz
 from compare import controllers as registry
+from compare.metrics import protection_trips
 from ocp.figures import plot_trajectories
 from ocp.metrics import STEP_TIME_KEYS, step_time_summary, trajectory_metrics
+from ocp.params import Config
 from ocp.scenarios import parse_profile
 from ocp.steady_state import initial_state
 
@@ -46,12 +50,28 @@ def run(args: argparse.Namespace) -> int:
     for key in STEP_TIME_KEYS:
         if key in traj and np.size(traj[key]):
             metrics.update(step_time_summary(traj[key], cfg.drive.h, key))
+    metrics.update(protection_trips(traj, cfg))
     save_npz(paths[0], **traj)
     plot_trajectories({args.controller: traj}, cfg, paths[1], title=f"{args.controller} on {profile.name}")
     if args.json:
         print_json(metrics, args)
     else:
         for k, v in metrics.items():
-            print(f"{k:>22s}  {v:.6g}")
+            print(f"{k:>22s}  {'-' if v is None else format(v, '.6g')}")
         print(f"wrote {paths[0]} and {paths[1]}")
+    if metrics["tripped"]:
+        print(f"afe simulate: the run TRIPPED the drive's protection at step {metrics['trip_step']}: "
+              + _trip_text(metrics, cfg), file=sys.stderr)
     return 0
+
+
+def _trip_text(m: dict[str, Any], cfg: Config) -> str:
+    """Which limits a tripped run passed, and first when (steps of :func:`compare.metrics.protection_trips`)."""
+    p, lim = cfg.drive, cfg.protection
+    what = []
+    if m["trip_step_i_g"] is not None:
+        what.append(f"|i_g| above {lim.i_trip:g} i_max = {lim.i_trip * p.i_max:.0f} A from step {m['trip_step_i_g']}")
+    if m["trip_step_v_dc"] is not None:
+        what.append(f"v_dc above {lim.v_dc_trip:g} v_ref = {lim.v_dc_trip * p.v_ref:.0f} V from step "
+                    f"{m['trip_step_v_dc']}")
+    return "; ".join(what) + " (limits: [protection] of the configuration)"

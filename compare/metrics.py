@@ -4,7 +4,8 @@ Adds what a per-trajectory summary cannot give alone: the spectrum of the
 grid current during a fault (peaks at the harmonics the paper discusses and
 the THD), the residual against the base controller's trajectory on the same
 scenario (the steady-state guarantee of rPB), the computation time per
-control step, and the longest excursion of ``|i_g|`` above ``i_max``.
+control step, the longest excursion of ``|i_g|`` above ``i_max``, and where a run passes the protection
+limits a drive enforces (``[protection]``: the run is marked as tripped, with the step and the signal).
 """
 
 from __future__ import annotations
@@ -17,11 +18,43 @@ from ocp.closed_loop import SIGNALS
 from ocp.metrics import STEP_TIME_KEYS, longest_run, step_time_summary, trajectory_metrics
 from ocp.params import Config
 
-__all__ = ["PEAKS_HZ", "amplitude_spectrum", "harmonic_content", "current_spectrum", "residual",
+__all__ = ["PEAKS_HZ", "TRIP_KEYS", "protection_trips", "amplitude_spectrum", "harmonic_content", "current_spectrum", "residual",
            "slice_trajectory", "scenario_metrics", "modulation_norm"]
 
 #: frequencies of the peaks reported in paper Section 4, Hz
 PEAKS_HZ = (50, 150, 250, 550, 650)
+
+
+#: the keys of :func:`protection_trips`
+TRIP_KEYS = ("tripped", "trip_step", "trip_step_i_g", "trip_step_v_dc")
+
+
+def protection_trips(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, int | None]:
+    """Where a trajectory passes the protection limits of ``cfg.protection`` (a drive would trip there).
+
+    Parameters
+    ----------
+    traj : trajectory with ``eta`` (T+1, 10): the states at steps 0..T
+    cfg : the drive (``i_max``, ``v_ref``) and its protection limits
+
+    Returns
+    -------
+    ``tripped`` : 1 when a state at steps 1..T passes a limit, else 0;
+    ``trip_step_i_g`` : the first step with ``|i_g| > protection.i_trip i_max``, None if none;
+    ``trip_step_v_dc`` : the first step with ``v_dc > protection.v_dc_trip v_ref``, None if none;
+    ``trip_step`` : the first of the two, None if none.
+    """
+    p, lim = cfg.drive, cfg.protection
+    eta = np.asarray(traj["eta"])[1:]
+
+    def first(over: np.ndarray) -> int | None:
+        hits = np.flatnonzero(over)
+        return int(hits[0]) + 1 if hits.size else None
+
+    steps = {"trip_step_i_g": first(np.hypot(eta[:, 2], eta[:, 3]) > lim.i_trip * p.i_max),
+             "trip_step_v_dc": first(eta[:, 1] > lim.v_dc_trip * p.v_ref)}
+    hit = [s for s in steps.values() if s is not None]
+    return {"tripped": int(bool(hit)), "trip_step": min(hit) if hit else None, **steps}
 
 
 def amplitude_spectrum(x: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray]:
@@ -152,7 +185,8 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
 
     Returns
     -------
-    The keys of :func:`ocp.metrics.trajectory_metrics`, plus ``longest_above_i_max`` (s),
+    The keys of :func:`ocp.metrics.trajectory_metrics`, plus ``longest_above_i_max`` (s), the trip keys
+    of :func:`protection_trips`,
     the spectrum keys of :func:`current_spectrum`, the residual keys of :func:`residual`
     and the keys of :func:`ocp.metrics.step_time_summary` of each series of
     :data:`ocp.metrics.STEP_TIME_KEYS` the trajectory has; ``solver_fail_frac``, the share of
@@ -164,6 +198,7 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     out = trajectory_metrics(traj, cfg)
     i_norm = np.hypot(traj["eta"][1:, 2], traj["eta"][1:, 3])
     out["longest_above_i_max"] = float(longest_run(i_norm > p.i_max) * p.h)
+    out.update(protection_trips(traj, cfg))
     if fault is not None:
         out.update(current_spectrum(traj, cfg, *fault))
     if base is not None:

@@ -231,6 +231,29 @@ def _resolved_table(records: list[dict[str, Any]]) -> str:
                       "first cost", "re-solve status", "re-solve cost", "kept"], rows)
 
 
+def _trip_table(records: list[dict[str, Any]], cfg: Config) -> str:
+    """Per controller: the runs that passed a protection limit (``tripped``), by signal, and where."""
+    rows = []
+    for c in _controllers(records):
+        rs = [r for r in _by(records, controller=c) if "error" not in r and r["metrics"]]
+        tripped = [r for r in rs if r["metrics"].get("tripped")]
+        by = {k: sum(_finite(r["metrics"].get(k)) for r in tripped) for k in ("trip_step_i_g", "trip_step_v_dc")}
+        where = ", ".join(f"{r['scenario']} (step {int(r['metrics']['trip_step'])})" for r in tripped[:5])
+        rows.append([c, len(rs), len(tripped), by["trip_step_i_g"], by["trip_step_v_dc"],
+                     where + (", ..." if len(tripped) > 5 else "") or "-"])
+    p = cfg.protection
+    return (f"A drive's protection trips the converter when |i_g| passes {p.i_trip:g} i_max = "
+            f"{p.i_trip * cfg.drive.i_max:.0f} A or v_dc passes {p.v_dc_trip:g} v_ref = "
+            f"{p.v_dc_trip * cfg.drive.v_ref:.0f} V (`[protection]`); a run past one would have stopped there. Its "
+            "metrics are those of the simulated run, marked `tripped` with the first step (`trip_step`, "
+            "`trip_step_i_g`, `trip_step_v_dc` in metrics.csv and metrics.json).\n\n"
+            + _md_table(["controller", "runs", "tripped", "by abs(i_g)", "by v_dc", "where (first step)"], rows))
+
+
+def _finite(x: Any) -> bool:
+    return x is not None and math.isfinite(x)
+
+
 def _figures(records: list[dict[str, Any]], trajs: dict[str, Trajs], cfg: Config, test: Profile,
              figdir: Path) -> list[tuple[str, Path]]:
     """Write the figures that this run's data allow; ``(caption, path)`` each."""
@@ -335,7 +358,8 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            _md_table(["claim (paper Section 4)", "measured here", "verdict"],
                      [[c.claim, c.measured, c.verdict] for c in claims]) if claims else
            "Not measured: the test profile is not in this run.",
-           "", "## Per scenario family\n", _family_summary(records), "",
+           "", "## Protection trips\n", _trip_table(records, cfg), "",
+           "## Per scenario family\n", _family_summary(records), "",
            "## Never worse than the base controller?\n",
            "Per family and rPB controller, the worst case over the family of (rPB minus base), signed so that "
            "a positive value is worse (the base's v_dc min minus rPB's; rPB's value minus the base's for the "

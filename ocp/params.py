@@ -34,6 +34,7 @@ __all__ = [
     "TrainParams",
     "OcpParams",
     "MpcParams",
+    "ProtectionParams",
     "Config",
     "load_config",
     "save_config",
@@ -402,6 +403,30 @@ class MpcParams(_Section):
                          "does not drift along the flat directions of the loss")
 
 
+@dataclass(frozen=True)
+class ProtectionParams(_Section):
+    """The protection a drive enforces: a state past one of these limits trips the converter.
+
+    Separate from the physical :data:`ENVELOPE` (where a state can be at all; outside it a run is
+    diverged, never a result): a run that passes a protection limit is a result, marked as tripped
+    with the step and the signal (:func:`compare.metrics.protection_trips`), since a real drive would
+    have stopped there.
+    """
+
+    _section = "protection"
+    i_trip: float = _f(1.5, "pos", "overcurrent trip: |i_g| above i_trip drive.i_max, per unit")
+    v_dc_trip: float = _f(1.2, "pos", "DC-link overvoltage trip: v_dc above v_dc_trip drive.v_ref, per unit")
+
+    def _check(self) -> None:
+        e = ENVELOPE
+        if not 1.0 < self.i_trip <= e.i_g_max:
+            raise ConfigError(f"protection.i_trip = {self.i_trip!r} is invalid: must be in (1, {e.i_g_max:g}] (above "
+                              "the controllers' own limit i_max, within the physical envelope ocp.params.ENVELOPE)")
+        if self.v_dc_trip > e.v_dc_max:
+            raise ConfigError(f"protection.v_dc_trip = {self.v_dc_trip!r} is invalid: must be <= {e.v_dc_max:g} "
+                              "(within the physical envelope ocp.params.ENVELOPE)")
+
+
 #: QP solvers of the CasADi wheel that ``mpc-rti`` can use: hpipm on the sparse (stage-structured) QP, the
 #: others on the condensed (dense) one
 RTI_QP_SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "piqp", "qrqp", "highs", "hpipm")
@@ -449,6 +474,7 @@ _SECTIONS: dict[str, type] = {
     "ocp": OcpParams,
     "mpc": MpcParams,
     "rti": RtiParams,
+    "protection": ProtectionParams,
 }
 
 
@@ -466,6 +492,7 @@ class Config:
     ocp: OcpParams = field(default_factory=OcpParams)
     mpc: MpcParams = field(default_factory=MpcParams)
     rti: RtiParams = field(default_factory=RtiParams)
+    protection: ProtectionParams = field(default_factory=ProtectionParams)
 
     def __post_init__(self) -> None:
         p = self.drive
@@ -473,6 +500,9 @@ class Config:
         if p_max < p_load:
             raise ConfigError(f"drive.i_max = {p.i_max!r} is invalid: the drive cannot carry its load (power limit "
                               f"p_max_factor V_g i_max = {p_max:.4g} W < tau_l w_ref = {p_load:.4g} W)")
+        if self.protection.v_dc_trip <= 1.0 + p.band:
+            raise ConfigError(f"protection.v_dc_trip = {self.protection.v_dc_trip!r} is invalid: must be above the top "
+                              f"of the v_dc band, 1 + drive.band = {1.0 + p.band:g} (else normal operation trips)")
         if self.train.ren_init == "slow" and self.rpb.gamma > 0:
             raise ConfigError(f"train.ren_init = 'slow' is invalid with rpb.gamma = {self.rpb.gamma}: the slow "
                               "init is defined for the contracting REN only (rpb.gamma = 0)")
