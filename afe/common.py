@@ -12,9 +12,7 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterator, TextIO
 
-import numpy as np
-
-from ocp.atomic import atomic_write
+from ocp import stored
 from ocp.jsonio import dumps
 from ocp.params import Config, load_config
 
@@ -201,5 +199,6 @@ def refuse_overwrite(paths: list[Path], force: bool) -> None:
 
 
 def save_npz(path: Path, **arrays: Any) -> Path:
-    """Atomic ``np.savez_compressed``."""
-    return atomic_write(path, lambda tmp: np.savez_compressed(tmp, **arrays))
+    """Atomic ``np.savez_compressed`` (:func:`ocp.stored.save_npz`); ``path``."""
+    stored.save_npz(path, arrays)
+    return Path(path)

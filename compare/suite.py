@@ -7,7 +7,8 @@ hashes the configuration and the code the results depend on (``ocp/``,
 ``rpb/`` with its checkpoints, the controller registry and the suite
 itself), so a stopped suite resumes where it stopped and a changed model
 never reuses stale results. Nothing valid in a run folder is ever overwritten;
-a damaged file (torn, edited) is named in a warning and recomputed.
+every file is stored with its checksum (:mod:`ocp.stored`), and a damaged one (torn, edited by
+hand, planted without its checksum) is named in a warning and recomputed.
 
 The controllers come from the registry (:mod:`compare.controllers`). The
 offline OCP bound (the registry's ``bound`` role) is not a closed loop: its
@@ -31,12 +32,10 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 from tqdm import tqdm
 
-from ocp.atomic import atomic_write
 from ocp.executor import WORKER_TIMEOUT, Lost, run_tasks
-from ocp.jsonio import dumps
 from ocp.params import Config, config_hash
 from ocp.steady_state import initial_state
-from ocp.stored import damaged, npz_problem, read_record
+from ocp.stored import CHECKSUM, code_digest, damaged, npz_problem, read_record, save_npz, write_record
 
 from . import controllers as registry
 from .metrics import scenario_metrics
@@ -64,39 +63,21 @@ class Task:
 CORE_FILES = ("compare/controllers.py", "compare/metrics.py", "compare/scenarios.py", "compare/suite.py")
 
 
-def _files(path: Path) -> Iterator[Path]:
-    # code, weights and configs; not the JSON and markdown records of how a checkpoint was made
-    if path.is_dir():
-        for p in sorted(path.rglob("*")):
-            if p.suffix in (".py", ".safetensors", ".toml") and "__pycache__" not in p.parts:
-                yield p
-    elif path.is_file():
-        yield path
-
-
 def run_key(cfg: Config, options: dict[str, dict[str, Any]] | None = None) -> str:
     """Hash (16 hex digits) of the configuration, the code the results depend on and the runners' options.
 
-    The code is the suite's :data:`CORE_FILES` and the ``depends`` of every registered controller;
-    an option whose value is a file enters with its contents, any other with its value.
+    The code is the suite's :data:`CORE_FILES` and the ``depends`` of every registered controller
+    (:func:`ocp.stored.code_digest`); an option whose value is a file enters with its contents, any
+    other with its value.
     """
-    root = registry.ROOT
     h = hashlib.sha256(config_hash(cfg, tuple(cfg.to_dict())).encode())
-    paths = dict.fromkeys([*CORE_FILES, *(d for c in registry.REGISTRY.values() for d in c.depends)])
-    for p in (f for rel in paths for f in _files(root / rel)):
-        h.update(str(p.relative_to(root)).encode())
-        h.update(p.read_bytes())
+    h.update(code_digest([*CORE_FILES, *(d for c in registry.REGISTRY.values() for d in c.depends)]).encode())
     for name, opts in sorted((options or {}).items()):
         for k, v in sorted(opts.items()):
             h.update(f"{name}.{k}={v}".encode())
             if isinstance(v, (str, Path)) and Path(v).is_file():
                 h.update(Path(v).read_bytes())
     return h.hexdigest()[:16]
-
-
-def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    with open(path, "wb") as fh:  # a file object, or numpy appends ".npz" to the temporary name
-        np.savez_compressed(fh, **arrays)
 
 
 class RunFolder:
@@ -114,9 +95,9 @@ class RunFolder:
         return self.path / f"{task.stem}.npz"
 
     def done(self, task: Task) -> bool:
-        """Whether a whole result of ``task`` is stored. A damaged one (torn or edited JSON, another
-        task's record, an unreadable or missing trajectory) is named in a warning and is not done, so
-        that it is recomputed (and replaced)."""
+        """Whether a whole result of ``task`` is stored. A damaged one (torn or edited JSON, one without
+        its checksum, another task's record, an unreadable, edited or missing trajectory) is named in a
+        warning and is not done, so that it is recomputed (and replaced)."""
         if task.stem not in self._done:
             self._done[task.stem] = self._check(task)
         return self._done[task.stem]
@@ -133,24 +114,30 @@ class RunFolder:
         elif not isinstance(metrics, dict) or not all(v is None or isinstance(v, (int, float))
                                                       for v in metrics.values()):
             why = "its metrics are not numbers"
-        elif self.traj_path(task).exists() or (metrics and task.scenario.name in TRAJ_SCENARIOS):
-            problem = npz_problem(self.traj_path(task), ("eta", "u", "d", "signals"))
+        elif "trajectory_sha256" in rec:
+            problem = npz_problem(self.traj_path(task), ("eta", "u", "d", "signals"), rec["trajectory_sha256"])
             why = f"trajectory {self.traj_path(task)}: {problem}" if problem else None
+        elif self.traj_path(task).exists():
+            why = f"trajectory {self.traj_path(task)}: not written with this record (no checksum of it in the record)"
+        elif metrics and task.scenario.name in TRAJ_SCENARIOS:
+            why = f"trajectory {self.traj_path(task)}: missing"
         if why:
             damaged(path, why)
             return False
         return True
 
     def write(self, task: Task, record: dict[str, Any], traj: dict[str, np.ndarray] | None) -> None:
-        """Store a finished run: the trajectory first, then the JSON that marks it complete."""
-        self.path.mkdir(parents=True, exist_ok=True)
+        """Store a finished run: the trajectory first, then the JSON (with the trajectory's checksum and its
+        own) that marks it complete."""
         if traj is not None:
-            atomic_write(self.traj_path(task), lambda p: _save_npz(p, traj))
-        atomic_write(self.json_path(task), lambda p: p.write_text(dumps(record, indent=1)))
+            record = {**record, "trajectory_sha256": save_npz(self.traj_path(task), traj)}
+        write_record(self.json_path(task), record)
         self._done[task.stem] = True
 
     def read(self, task: Task) -> dict[str, Any]:
+        """The record of a task that is :meth:`done` (metrics ``None`` read back as NaN)."""
         rec = json.loads(self.json_path(task).read_text())
+        rec.pop(CHECKSUM, None)
         rec["metrics"] = {k: math.nan if v is None else v for k, v in rec["metrics"].items()}
         return rec
 

@@ -5,9 +5,10 @@ the full-load operating point, and the optimal ``u`` is replayed on the exact
 model. Work is spread over local worker processes or a Dask cluster through the
 same ``concurrent.futures`` interface. Results are written by the calling
 process (workers need no shared file system), one JSON record and one ``.npz``
-trajectory per fault, atomically, under a key that hashes the model, the loss,
-the solver settings, the formulation version and the fault: a killed run
-resumes where it stopped and nothing is reused after a parameter change.
+trajectory per fault, atomically and with their checksums (:mod:`ocp.stored`), under a
+key that hashes the model, the loss, the solver settings, the fault and the content of the
+code that computes the bound (:data:`SOURCES`): a killed run resumes where it stopped,
+nothing is reused after a parameter or code change, and an edited entry is recomputed.
 
 Dask workers should run one thread each (``dask worker --nthreads 1``): a
 worker process builds each NLP once and solves one fault at a time.
@@ -27,22 +28,22 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from .atomic import atomic_write
 from .closed_loop import SIGNALS, simulate
 from .executor import WORKER_TIMEOUT, Lost, run_tasks
-from .jsonio import dumps
 from .metrics import trajectory_metrics
 from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
 from .steady_state import cache_dir, initial_state
-from .stored import damaged, npz_problem, read_record
+from .stored import (code_digest, damaged, module_sources, npz_problem, private_folder, read_record, save_npz,
+                     write_record)
 
-__all__ = ["FORMULATION", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
+__all__ = ["SOURCES", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
            "timing_summary"]
 
-#: version of the NLP formulation; part of the cache key, bump it when :mod:`ocp.nlp` changes results
-FORMULATION = 4
+#: the code a bound depends on (:func:`ocp.stored.module_sources`: this module and what it imports,
+#: :mod:`ocp.nlp` and the model among them): part of the cache key
+SOURCES = "ocp.bounds"
 #: the modulation m_g in the signals of a trajectory
 _K_M = SIGNALS.index("m_a")
 #: configuration sections a bound depends on
@@ -63,8 +64,8 @@ def _profile_dict(profile: Profile) -> dict[str, Any]:
 
 
 def bound_key(cfg: Config, profile: Profile) -> str:
-    """Cache key (16 hex digits) of the bound of ``profile`` under ``cfg``."""
-    data = {"formulation": FORMULATION, "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
+    """Cache key (16 hex digits) of the bound of ``profile`` under ``cfg`` and the code of :data:`SOURCES`."""
+    data = {"code": code_digest(module_sources(SOURCES)), "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
             "profile": {k: v for k, v in _profile_dict(profile).items() if k != "name"}}
     return hashlib.sha256(json.dumps(data, sort_keys=True, allow_nan=False).encode()).hexdigest()[:16]
 
@@ -286,19 +287,13 @@ def _paths(cache: Path, name: str, key: str) -> tuple[Path, Path]:
 
 
 def _store(cache: Path, record: dict[str, Any], arrays: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Write the trajectory, then the record (its presence marks the entry complete)."""
+    """Write the trajectory, then the record with its checksum (its presence marks the entry complete)."""
     json_path, npz_path = _paths(cache, record["name"], record["key"])
-    cache.mkdir(parents=True, exist_ok=True)
     if arrays:
-        def write_npz(tmp: Path) -> None:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-
-        atomic_write(npz_path, write_npz)
-        record = {**record, "trajectory": str(npz_path.resolve())}
+        record = {**record, "trajectory": str(npz_path.resolve()), "trajectory_sha256": save_npz(npz_path, arrays)}
     else:
         record = {**record, "trajectory": None}
-    atomic_write(json_path, lambda tmp: tmp.write_text(dumps(record, indent=1)))
+    write_record(json_path, record)
     return record
 
 
@@ -315,7 +310,7 @@ _SOLVED_KEYS = ("iterations", "solve_time", "replay_cost", "base_cost", "metrics
 
 def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None:
     """The cached record of ``profile``; None when absent or damaged (named in a warning: torn or edited
-    JSON, keys missing, another key, an unreadable trajectory), so that it is recomputed."""
+    JSON, keys missing, another key, an unreadable or edited trajectory), so that it is recomputed."""
     key = bound_key(cfg, profile)
     json_path, _ = _paths(cache, profile.name, key)
     record = read_record(json_path, _KEYS)
@@ -325,8 +320,8 @@ def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None
     if record["key"] != key:
         why = f"its key is {record['key']!r}, not {key!r}"
     elif record["trajectory"]:
-        missing = [k for k in _SOLVED_KEYS if k not in record]
-        problem = npz_problem(record["trajectory"], ("eta", "u", "d", "signals"))
+        missing = [k for k in (*_SOLVED_KEYS, "trajectory_sha256") if k not in record]
+        problem = npz_problem(record["trajectory"], ("eta", "u", "d", "signals"), record.get("trajectory_sha256"))
         if missing:
             why = f"no {', '.join(missing)}"
         elif problem:
@@ -361,8 +356,8 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     workers : local worker processes (default: ``os.cpu_count()``); 1 solves in this process
     scheduler : Dask scheduler address (``"tcp://host:8786"``) or a ``distributed.Client``;
         overrides ``workers``
-    cache : folder of the results (default :func:`default_cache`); entries are keyed by
-        :func:`bound_key`, so one folder serves any number of configurations
+    cache : folder of the results (default :func:`default_cache`, made private to the user); entries
+        are keyed by :func:`bound_key`, so one folder serves any number of configurations
     progress : show a tqdm progress bar (stderr)
     force : recompute entries already in the cache
     retry_failed : recompute the cached entries of failed solves only, reuse the successes
@@ -399,7 +394,7 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     with ``status`` ``"not run: ..."`` or ``"KilledWorker: ..."``, ``success`` False, ``lost`` True,
     no trajectory, and is not cached: the next call computes it. Ctrl-C stops the workers; what finished is cached.
     """
-    cache = Path(cache) if cache is not None else default_cache()
+    cache = Path(cache) if cache is not None else private_folder(default_cache())
     workers = (os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers = {workers} is invalid: must be >= 1")
@@ -423,9 +418,15 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
 
 
 def load_trajectory(record: dict[str, Any]) -> dict[str, np.ndarray]:
-    """The replayed trajectory of a record (``eta``, ``u``, ``d``, ``signals``, ``eta_nlp``)."""
+    """The replayed trajectory of a record (``eta``, ``u``, ``d``, ``signals``, ``eta_nlp``).
+
+    Raises ValueError naming the file when it is not the one recorded (``trajectory_sha256``).
+    """
     if not record.get("trajectory"):
         raise ValueError(f"bound {record.get('name')!r} has no trajectory (status {record.get('status')!r})")
+    problem = npz_problem(record["trajectory"], sha256=record.get("trajectory_sha256"))
+    if problem:
+        raise ValueError(f"bound {record.get('name')!r}: trajectory {record['trajectory']}: {problem}")
     with np.load(record["trajectory"]) as data:
         return {k: data[k] for k in data.files}
 

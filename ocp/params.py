@@ -553,6 +553,8 @@ def load_config(path: str | Path | None) -> Config:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:
         raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except OSError as exc:  # a folder, no permission, ...: a read error, not a write error
+        raise ConfigError(f"cannot read config file {str(path)!r}: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:  # a binary file is not UTF-8 text
         raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
     try:

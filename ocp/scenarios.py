@@ -84,9 +84,11 @@ class Profile:
     def __post_init__(self) -> None:
         if self.steps < 1:
             raise ConfigError(f"profile {self.name!r}: steps = {self.steps} is invalid: must be >= 1")
-        if self.load is not None and not (0.0 <= self.load <= 1.0):
-            raise ConfigError(f"profile {self.name!r}: load = {self.load} is invalid: must be in [0, 1] "
-                              f"(per unit of tau_max)")
+        # the range of drive.load_fraction; whether a steady state exists at it is operating_point's to say
+        if self.load is not None and not (0.0 <= self.load <= ENVELOPE.load_max):  # NaN fails too
+            raise ConfigError(f"profile {self.name!r}: load = {self.load} is invalid: must be in "
+                              f"[0, {ENVELOPE.load_max:g}] (times the rated torque, as drive.load_fraction, "
+                              f"ocp.params.ENVELOPE)")
         for ev in (*self.faults, *self.loads):
             if ev.end <= ev.start:
                 raise ConfigError(f"profile {self.name!r}: a fault ends (step {ev.end}) before it starts "

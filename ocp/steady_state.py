@@ -5,8 +5,9 @@ L are scalar per axis, the controller works in the frame of ``v_g``), so with
 the currents expressed in the frame of ``v_g`` the balanced grid gives a
 time-invariant map ``z+ = Rot(-w_g h) F(z, u, d)`` whose fixed point is the
 periodic steady state of the alpha-beta loop. :func:`dq_fixed_point` solves
-it with Newton (CasADi ``rootfinder``); :func:`operating_point` starts it from
-a settled simulation and caches it per config, :func:`ocp.linearize.equilibrium`
+it with Newton (CasADi ``rootfinder``, at most :data:`NEWTON_MAX_ITER` full steps);
+:func:`operating_point` starts it from a settled simulation and caches it per config and
+per content of the code that computes it (:data:`SOURCES`), :func:`ocp.linearize.equilibrium`
 starts it from :func:`analytic_guess` (no simulation, so unstable gains too).
 ``operating_point(cfg, load)`` is the steady state at another load, cached per
 load; :func:`initial_state` the one a profile starts in.
@@ -15,6 +16,7 @@ load; :func:`initial_state` the one a profile starts in.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import os
 from functools import lru_cache
@@ -23,16 +25,19 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-from . import jsonio
-from .atomic import atomic_write
 from .closed_loop import DivergedError, check_envelope, closed_loop_function, simulate
 from .frames import rotate_currents
 from .params import Config, ConfigError, config_hash
 from .scenarios import Profile, balanced, disturbance
-from .stored import damaged, read_record
+from .stored import code_digest, damaged, module_sources, note, private_folder, read_record, write_record
 
-__all__ = ["dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point", "operating_point",
-           "initial_state", "cache_dir"]
+__all__ = ["NEWTON_MAX_ITER", "SOURCES", "dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point",
+           "operating_point", "operating_point_path", "initial_state", "cache_dir"]
+
+#: the most Newton iterations of :func:`dq_fixed_point` (it converges in about 5 where a steady state exists)
+NEWTON_MAX_ITER = 50
+#: the code an operating point depends on (:func:`ocp.stored.module_sources`): part of its cache key
+SOURCES = "ocp.steady_state"
 
 
 def cache_dir() -> Path:
@@ -75,6 +80,9 @@ def analytic_guess(cfg: Config) -> np.ndarray:
 def dq_fixed_point(cfg: Config, z0: np.ndarray) -> np.ndarray:
     """(10,) fixed point of the dq map (balanced grid, nominal load, ``u = 0``) by Newton from ``z0`` (10,).
 
+    Full Newton steps, at most :data:`NEWTON_MAX_ITER`: CasADi's line search backtracks without end
+    once the map gives NaN (past the torque limit), and printed a warning per evaluation.
+
     Raises
     ------
     ValueError
@@ -82,7 +90,8 @@ def dq_fixed_point(cfg: Config, z0: np.ndarray) -> np.ndarray:
     """
     z = ca.SX.sym("z", 10)
     g = ca.Function("g", [z], [dq_map_function(cfg)(z, ca.DM.zeros(2), ca.DM(nominal_disturbance(cfg))) - z])
-    solver = ca.rootfinder("op", "newton", g, {"abstol": 1e-10, "max_iter": 50, "error_on_fail": True})
+    solver = ca.rootfinder("op", "newton", g, {"abstol": 1e-10, "max_iter": NEWTON_MAX_ITER, "error_on_fail": True,
+                                               "line_search": False, "show_eval_warnings": False})
     try:
         zs = np.asarray(solver(z0)).ravel()
     except RuntimeError as exc:
@@ -109,9 +118,17 @@ def _solve(cfg: Config) -> np.ndarray:
     return z
 
 
+def operating_point_path(cfg: Config) -> Path:
+    """The cache file of the operating point of ``cfg``: keyed by its ``drive`` and ``controller`` sections
+    and the content of the code that computes it (:data:`SOURCES`)."""
+    key = hashlib.sha256(f"{config_hash(cfg, ('drive', 'controller'))}:{code_digest(module_sources(SOURCES))}"
+                         .encode()).hexdigest()[:16]
+    return cache_dir() / f"operating_point_{key}.json"
+
+
 @lru_cache(maxsize=16)
 def _operating_point(cfg: Config) -> tuple[float, ...]:
-    path = cache_dir() / f"operating_point_{config_hash(cfg, ('drive', 'controller'))}.json"
+    path = operating_point_path(cfg)
     record = read_record(path, ("eta",))
     if record is not None:
         eta = record["eta"]
@@ -120,21 +137,41 @@ def _operating_point(cfg: Config) -> tuple[float, ...]:
             return tuple(float(v) for v in eta)
         damaged(path, "eta is not 10 finite numbers")
     eta = _solve(cfg)
-    atomic_write(path, lambda tmp: tmp.write_text(jsonio.dumps({"eta": eta})))
+    try:
+        private_folder(path.parent)
+        write_record(path, {"eta": eta}, indent=None)
+    except OSError as exc:  # a read-only cache: the result is still right, only not kept
+        note(f"cannot write {path}: {exc.strerror or exc}; the operating point is not cached")
     return tuple(eta.tolist())
 
 
 def operating_point(cfg: Config, load: float | None = None) -> np.ndarray:
     """(10,) periodic steady state at grid angle 0 (step 0), balanced grid.
 
-    ``load``: the load torque per unit of ``tau_max`` (default: the drive's ``load_fraction``).
+    ``load``: the load torque per unit of ``tau_max`` (default: the drive's ``load_fraction``), in the
+    range of ``drive.load_fraction``.
+
+    Raises
+    ------
+    ConfigError
+        for a load outside that range.
+    ValueError
+        (:class:`~ocp.closed_loop.DivergedError` among them) naming the load, when there is no steady
+        state at it (e.g. at or past the torque limit ``controller.torque_limit_factor``), after a
+        bounded number of Newton iterations.
     """
     if load is not None and load != cfg.drive.load_fraction:
-        if not 0.0 <= load <= cfg.controller.torque_limit_factor:
-            raise ConfigError(f"load = {load} is invalid: must be in [0, controller.torque_limit_factor = "
-                              f"{cfg.controller.torque_limit_factor}] (per unit of tau_max)")
-        cfg = cfg.replace(drive=dataclasses.replace(cfg.drive, load_fraction=float(load)))
-    return np.array(_operating_point(cfg))
+        try:
+            cfg = cfg.replace(drive=dataclasses.replace(cfg.drive, load_fraction=float(load)))
+        except ConfigError as exc:
+            raise ConfigError(f"load = {load} is invalid: {exc}") from None
+    try:
+        return np.array(_operating_point(cfg))
+    except ValueError as exc:
+        limit = cfg.controller.torque_limit_factor
+        hint = (f" (at or past the torque limit controller.torque_limit_factor = {limit})"
+                if cfg.drive.load_fraction >= limit else "")
+        raise (DivergedError if isinstance(exc, DivergedError) else ValueError)(f"no steady state at load {cfg.drive.load_fraction:g} tau_max{hint}: {exc}") from None
 
 
 def initial_state(cfg: Config, profile: Profile) -> np.ndarray:

@@ -1,20 +1,121 @@
-"""Reading back stored results: a damaged file is named in a warning and treated as absent, so that
-the caller recomputes it.
+"""Stored results: keyed by the code that made them, written with a checksum, read back verified.
 
-Results are written atomically (:mod:`ocp.atomic`), but a disk error, a copy cut short or a hand
-edit can still damage them; every cache and run folder reads through these checks.
+Every cache and run folder of the project goes through this module:
+
+- :func:`code_digest` hashes the source files a result depends on (the suite's run key, the
+  operating point, the OCP bounds, generated C), so that a changed model never reuses a stale
+  result; :func:`module_sources` lists the files of a module and of every project module it imports;
+- :func:`write_record` stores a JSON record with the SHA-256 of its content and :func:`save_npz`
+  an ``.npz`` whose SHA-256 it returns (to be kept in the record that points to it), both
+  atomically (:mod:`ocp.atomic`);
+- :func:`read_record` and :func:`npz_problem` read them back: a file that is torn, edited by hand,
+  planted without its checksum or unreadable is named in a warning (:func:`damaged`) and treated
+  as absent, so that the caller recomputes it.
+
+A checksum names accidental damage and hand edits; against another user writing into the cache,
+:func:`private_folder` keeps the cache folders private to the user.
 """
 
 from __future__ import annotations
 
+import ast
+import hashlib
 import json
+import os
+import stat
 import sys
+from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 
-__all__ = ["damaged", "read_record", "npz_problem"]
+from .atomic import atomic_write
+from .jsonio import dumps, jsonable
+
+__all__ = ["ROOT", "CHECKSUM", "code_digest", "module_sources", "file_digest", "note", "damaged", "write_record",
+           "read_record", "save_npz", "npz_problem", "private_folder"]
+
+#: the repository root: source paths are relative to it
+ROOT = Path(__file__).resolve().parent.parent
+#: the key of a record's checksum (SHA-256 of the record without it, :func:`_canonical`)
+CHECKSUM = "sha256"
+#: the files of a folder that results depend on: code, weights and configurations (not the JSON and
+#: markdown records of how a checkpoint was made)
+SOURCE_SUFFIXES = (".py", ".safetensors", ".toml")
+
+
+def _files(path: Path) -> Iterator[Path]:
+    if path.is_dir():
+        for p in sorted(path.rglob("*")):
+            if p.suffix in SOURCE_SUFFIXES and "__pycache__" not in p.parts:
+                yield p
+    elif path.is_file():
+        yield path
+
+
+@lru_cache(maxsize=64)
+def _code_digest(root: Path, paths: tuple[str, ...]) -> str:
+    h = hashlib.sha256()
+    for p in (f for rel in dict.fromkeys(paths) for f in _files(root / rel)):
+        h.update(str(p.relative_to(root)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def code_digest(paths: Iterable[str]) -> str:
+    """SHA-256 (hex) of the files at ``paths`` (relative to :data:`ROOT`; a folder stands for its
+    ``.py``, ``.safetensors`` and ``.toml`` files), names and contents.
+
+    Computed once per process: a process runs the code it imported, whatever changes on disk later.
+    """
+    return _code_digest(ROOT, tuple(paths))
+
+
+@lru_cache(maxsize=16)
+def _module_sources(root: Path, module: str) -> tuple[str, ...]:
+    packages = {p.name for p in root.iterdir() if (p / "__init__.py").is_file()}
+    seen: dict[str, None] = {}
+    todo = [module]
+    while todo:
+        name = todo.pop()
+        base = root.joinpath(*name.split("."))
+        path = base / "__init__.py" if base.is_dir() else base.with_suffix(".py")
+        if not path.is_file() or str(path.relative_to(root)) in seen:
+            continue
+        seen[str(path.relative_to(root))] = None
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        for node in ast.walk(ast.parse(path.read_bytes(), str(path))):  # imports inside functions too
+            if isinstance(node, ast.Import):
+                todo += [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                parts = package.split(".")
+                origin = ".".join(parts[:len(parts) - node.level + 1] if node.level else [])
+                target = ".".join(filter(None, [origin, node.module or ""]))
+                todo += [target, *(f"{target}.{a.name}" for a in node.names)]  # `from . import x`
+        todo = [t for t in todo if t.split(".")[0] in packages]
+    return tuple(sorted(seen))
+
+
+def module_sources(module: str) -> tuple[str, ...]:
+    """Paths (relative to :data:`ROOT`) of ``module`` (dotted name) and of every project module it
+    imports, transitively (read from the source, imports inside functions included)."""
+    return _module_sources(ROOT, module)
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 (hex) of the file at ``path``."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@lru_cache(maxsize=None)
+def note(text: str) -> None:
+    """Print the one-line note ``text`` on stderr, once per process (e.g. a cache that cannot be used)."""
+    print(f"note: {text}", file=sys.stderr)
 
 
 def damaged(path: str | Path, why: str) -> None:
@@ -22,13 +123,30 @@ def damaged(path: str | Path, why: str) -> None:
     print(f"warning: {path} is damaged ({why}); recomputing it", file=sys.stderr)
 
 
+def _canonical(record: dict[str, Any]) -> bytes:
+    """The bytes a record's checksum is taken of: its strict JSON with sorted keys, without the checksum."""
+    return json.dumps(jsonable({k: v for k, v in record.items() if k != CHECKSUM}), sort_keys=True,
+                      allow_nan=False, separators=(",", ":")).encode()
+
+
+def write_record(path: str | Path, record: dict[str, Any], indent: int | None = 1) -> Path:
+    """Write ``record`` (a JSON object) atomically to ``path``, with the SHA-256 of its content under
+    :data:`CHECKSUM`."""
+    checked = {**jsonable(record), CHECKSUM: hashlib.sha256(_canonical(record)).hexdigest()}
+    return atomic_write(path, lambda tmp: tmp.write_text(dumps(checked, indent=indent)))
+
+
 def read_record(path: str | Path, required: tuple[str, ...] = ()) -> dict[str, Any] | None:
-    """The JSON object at ``path``; None when it is absent, or (with a warning) when it is not valid
-    JSON, not an object, or lacks a key of ``required``."""
+    """The JSON object at ``path`` written by :func:`write_record` (without its checksum); None when it
+    is absent, or (with a warning naming the file) when it cannot be read, is not a JSON object, has no
+    checksum or one that does not match its content, or lacks a key of ``required``."""
     path = Path(path)
     try:
         text = path.read_text()
     except FileNotFoundError:
+        return None
+    except (OSError, UnicodeDecodeError) as exc:
+        damaged(path, f"cannot read it: {getattr(exc, 'strerror', None) or exc}")
         return None
     try:
         record = json.loads(text)
@@ -38,17 +156,36 @@ def read_record(path: str | Path, required: tuple[str, ...] = ()) -> dict[str, A
     if not isinstance(record, dict):
         damaged(path, "not a JSON object")
         return None
+    if not isinstance(record.get(CHECKSUM), str):
+        damaged(path, "it has no checksum")
+        return None
+    if record[CHECKSUM] != hashlib.sha256(_canonical(record)).hexdigest():
+        damaged(path, "its content does not match its checksum: edited after it was written")
+        return None
     missing = [k for k in required if k not in record]
     if missing:
         damaged(path, f"no {', '.join(missing)}")
         return None
+    del record[CHECKSUM]
     return record
 
 
-def npz_problem(path: str | Path, keys: tuple[str, ...] = ()) -> str | None:
-    """Why the ``.npz`` at ``path`` cannot be used (missing, unreadable, lacking an array of ``keys``),
-    or None when every array in it reads back (decompressing checks the zip's CRCs)."""
+def save_npz(path: str | Path, arrays: dict[str, Any]) -> str:
+    """``np.savez_compressed`` of ``arrays`` to ``path``, atomically; the SHA-256 (hex) of the file."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as fh:  # a file object, or numpy appends ".npz" to a name without it
+            np.savez_compressed(fh, **arrays)
+
+    return file_digest(atomic_write(path, write))
+
+
+def npz_problem(path: str | Path, keys: tuple[str, ...] = (), sha256: str | None = None) -> str | None:
+    """Why the ``.npz`` at ``path`` cannot be used (missing, unreadable, not the file of checksum
+    ``sha256`` when given, lacking an array of ``keys``), or None when every array in it reads back
+    (decompressing checks the zip's CRCs)."""
     try:
+        if sha256 is not None and file_digest(path) != sha256:
+            return "its content does not match the checksum recorded with it"
         with np.load(path) as z:
             missing = [k for k in keys if k not in z.files]
             if missing:
@@ -60,3 +197,31 @@ def npz_problem(path: str | Path, keys: tuple[str, ...] = ()) -> str | None:
     except Exception as exc:  # noqa: BLE001 - BadZipFile, zlib.error, EOFError, ValueError, OSError, ...
         return f"unreadable: {type(exc).__name__}: {exc}"
     return None
+
+
+def private_folder(path: str | Path) -> Path:
+    """``path`` as a folder only its owner can use: created with mode 0700 (and so are the missing
+    folders above it), or, when it exists, checked to belong to this user and made 0700.
+
+    Raises
+    ------
+    PermissionError
+        naming the folder, when it belongs to another user (its files cannot be trusted) or cannot
+        be created or restricted.
+    """
+    path = Path(path)
+    try:
+        for p in reversed([path, *path.parents]):  # mkdir(parents=True) would make the folders above 0755
+            if not p.exists():
+                p.mkdir(mode=0o700, exist_ok=True)
+        st = path.stat()
+    except OSError as exc:
+        raise PermissionError(f"cannot create folder {path}: {exc.strerror or exc}") from None
+    if hasattr(os, "getuid") and st.st_uid != os.getuid():
+        raise PermissionError(f"folder {path} belongs to another user (uid {st.st_uid}): its files are not used")
+    if stat.S_IMODE(st.st_mode) & 0o077:
+        try:
+            path.chmod(0o700)
+        except OSError as exc:
+            raise PermissionError(f"cannot make folder {path} private: {exc.strerror or exc}") from None
+    return path

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import os
+import subprocess
+import sys
 from collections import Counter
 
 import numpy as np
 import pytest
 
 from compare.controllers import run_base
-from ocp.params import Config, ConfigError
-from ocp.scenarios import (FAULT_KINDS, Fault, Profile, disturbance, fault_set, grid_voltage, load_torque,
+from compare.scenarios import LOAD_FRACTIONS
+from ocp.params import ENVELOPE, Config, ConfigError
+from ocp.scenarios import (FAULT_KINDS, Fault, LoadStep, Profile, disturbance, fault_set, grid_voltage, load_torque,
                            parse_profile, phase_drop)
 from ocp.steady_state import initial_state, operating_point
 
@@ -42,8 +47,8 @@ def test_partial_load_starts_in_its_own_steady_state() -> None:
     assert np.abs(traj["eta"][per:] - traj["eta"][:-per]).max() < 1e-6 * np.abs(traj["eta"]).max()
     assert traj["eta"][:, 1] == pytest.approx(CFG.drive.v_ref, rel=1e-6)
     assert operating_point(CFG, CFG.drive.load_fraction) == pytest.approx(operating_point(CFG))
-    with pytest.raises(ConfigError, match="load = 1.5"):
-        operating_point(CFG, 1.5)
+    with pytest.raises(ConfigError, match="load = 2.5"):
+        operating_point(CFG, 2.5)
 
 
 def test_robust_sets_are_seeded_cover_the_kinds_and_leave_the_paper_sets_alone() -> None:
@@ -73,8 +78,9 @@ def test_profile_strings() -> None:
     assert parse_profile("phase_a:300:1500:1", CFG).load is None
     assert parse_profile("robust:3", CFG) == fault_set(CFG, "robust")[3]
     assert parse_profile("robust_heldout:0", CFG) == fault_set(CFG, "robust_heldout")[0]
-    with pytest.raises(ConfigError, match="load = 1.2"):
-        parse_profile("phase_a:300:1500:1:1.2", CFG)
+    assert parse_profile("phase_a:300:1500:1:1.05", CFG).load == 1.05  # the load family's overload, as a start
+    with pytest.raises(ConfigError, match="load = 2.2"):
+        parse_profile("phase_a:300:1500:1:2.2", CFG)
     with pytest.raises(ConfigError, match="phase_a"):
         parse_profile("phase_d:300:1500:1", CFG)
 
@@ -89,3 +95,29 @@ def test_bad_robust_config_is_refused_naming_the_field(bad) -> None:
 def test_disturbance_at_partial_load_has_the_load_outside_the_load_steps() -> None:
     d = disturbance(Profile(10, load=0.5), CFG.drive)
     assert d[:, 0] == pytest.approx(0.5 * CFG.drive.tau_max)
+
+
+def test_one_load_range_for_profiles_load_steps_and_the_drive() -> None:
+    """Every load is refused past the one bound of ocp.params.ENVELOPE (load steps may also be negative)."""
+    top = ENVELOPE.load_max
+    for ok in (0.0, 1.05, top):  # 1.05: the load family's torque-limit load
+        assert Profile(10, load=ok).load == ok
+        assert Profile(10, loads=(LoadStep(0, 5, ok),)).loads[0].fraction == ok
+        assert dataclasses.replace(CFG.drive, load_fraction=ok).load_fraction == ok
+    for bad in (top + 0.1, math.nan):
+        for make in (lambda: Profile(10, load=bad), lambda: Profile(10, loads=(LoadStep(0, 5, bad),)),
+                     lambda: dataclasses.replace(CFG.drive, load_fraction=bad)):
+            with pytest.raises(ConfigError, match=f"{top:g}]" if bad > top else "load"):
+                make()
+    assert max(LOAD_FRACTIONS) <= top
+
+
+def test_no_steady_state_past_the_torque_limit_is_one_line_within_30_s(tmp_path) -> None:
+    """At the torque limit no steady state exists: a bounded Newton fails naming the load, no NaN warnings
+    (CasADi's line search went on without end, printing a warning per evaluation)."""
+    code = ("from ocp.params import Config\nfrom ocp.steady_state import operating_point\n"
+            "try:\n    operating_point(Config(), load=1.05)\nexcept ValueError as exc:\n    print(exc)\n")
+    env = {**os.environ, "AFE_CACHE_DIR": str(tmp_path)}
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, env=env)
+    assert res.returncode == 0 and res.stderr == ""
+    assert res.stdout.count("\n") == 1 and res.stdout.startswith("no steady state at load 1.05 tau_max")
