@@ -2,11 +2,15 @@
 
 :func:`compile_function` writes the C code of a CasADi ``Function`` with
 ``casadi.CodeGenerator``, compiles it with ``gcc -O3 -march=native`` into a
-shared library and caches it under ``ocp.steady_state.cache_dir()/codegen/``,
-keyed by a hash of the generated code (which holds every constant, e.g. the
-weights of a network), the compiler flags, the libraries and the machine. It
-returns ``None`` when no C compiler is found; callers then keep the CasADi
-(Python) path.
+shared library and caches it under ``ocp.steady_state.cache_dir()/codegen/``
+(private to the user), keyed by a hash of the generated code (which holds every
+constant, e.g. the weights of a network), the code of this module, the compiler
+flags, the libraries and the machine. The SHA-256 of each library is recorded
+when it is built and checked before it is loaded: a library that does not match
+(planted, tampered with, truncated) is refused with a one-line note and rebuilt.
+It returns ``None``, with a one-line note on stderr, when no C compiler works
+or the cache folder cannot be written; callers then keep the CasADi (Python)
+path.
 
 Two ways to call the library:
 
@@ -29,6 +33,7 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 from functools import lru_cache
 from pathlib import Path
@@ -37,7 +42,9 @@ from typing import Sequence
 import casadi as ca
 import numpy as np
 
+from .atomic import atomic_write
 from .steady_state import cache_dir
+from .stored import code_digest, file_digest, note, private_folder, read_record, write_record
 
 __all__ = ["CFLAGS", "compiler", "compile_function", "external", "CFunction", "time_in_c"]
 
@@ -47,11 +54,23 @@ CFLAGS = ("-O3", "-march=native", "-fPIC")
 
 @lru_cache(maxsize=1)
 def compiler() -> str | None:
-    """Path of the C compiler (``$CC``, else ``gcc``, else ``cc``), or None when there is none."""
-    for name in (os.environ.get("CC"), "gcc", "cc"):
-        if name and shutil.which(name):
-            return shutil.which(name)
-    return None
+    """Path of the C compiler (``$CC``, else ``gcc``, else ``cc``) when it compiles a small program, else
+    None (with a one-line note on stderr when one was found but does not work, e.g. ``CC=/bin/false``)."""
+    name = next((n for n in (os.environ.get("CC"), "gcc", "cc") if n and shutil.which(n)), None)
+    if name is None:
+        return None
+    cc = shutil.which(name)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "probe.c"
+        src.write_text("int main(void) { return 0; }\n")
+        try:
+            _run([cc, str(src), "-o", str(Path(tmp) / "probe")], f"the C compiler {cc}")
+        except (OSError, BuildError) as exc:  # a compiler that cannot run, or fails
+            why = (exc.headline if isinstance(exc, BuildError)
+                   else f"the C compiler {cc} cannot run: {exc.strerror or exc}")
+            note(f"{why}; using the Python path instead of generated C")
+            return None
+    return cc
 
 
 def _casadi_dirs() -> tuple[str, str]:
@@ -59,30 +78,65 @@ def _casadi_dirs() -> tuple[str, str]:
     return ca.GlobalOptions.getCasadiIncludePath(), ca.GlobalOptions.getCasadiPath()
 
 
+class BuildError(RuntimeError):
+    """A compiler or generated program failed: ``headline`` (one line) and its messages."""
+
+    def __init__(self, headline: str, output: str) -> None:
+        super().__init__(f"{headline}:\n{output}" if output else headline)
+        self.headline = headline
+
+
 def _run(cmd: list[str], what: str) -> None:
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
-        raise RuntimeError(f"{what} failed ({' '.join(cmd[:3])} ...):\n{res.stderr[-2000:]}")
+        raise BuildError(f"{what} failed (exit {res.returncode}: {' '.join(cmd[:3])} ...)", res.stderr[-2000:])
+
+
+def _verified(target: Path) -> bool:
+    """Whether ``target`` is the file built there: its SHA-256 is the one recorded when it was built
+    (``<target>.json``). A mismatch is named in a one-line note."""
+    if not target.exists():
+        return False
+    record = read_record(target.with_name(target.name + ".json"), ("sha256_of_file",))
+    try:
+        good = record is not None and file_digest(target) == record["sha256_of_file"]
+    except OSError:
+        good = False
+    if not good:
+        print(f"warning: {target} is not the file built there (its SHA-256 is not the one recorded when it "
+              "was built); refusing to load it, rebuilding it", file=sys.stderr)
+    return good
 
 
 def _build(code: str, name: str, kind: str, libs: Sequence[str], link: Sequence[str]) -> Path | None:
-    """Compile ``code`` into ``cache_dir()/codegen/<name>_<hash>/`` (a shared library or a program)."""
+    """Compile ``code`` into ``cache_dir()/codegen/<name>_<hash>/`` (a shared library or a program).
+
+    A file already there is used only when its SHA-256 is the one recorded when it was built; else it is
+    rebuilt. None, with a one-line note, without a working compiler, when the folder cannot be used
+    (read-only, another user's) or the compilation fails.
+    """
     cc = compiler()
     if cc is None:
         return None
     inc, libdir = _casadi_dirs()
     flags = list(CFLAGS) + (["-shared"] if kind == "so" else [])
-    key_text = "\n".join([code, cc, *flags, *libs, *link, platform.machine(), platform.node(), ca.__version__])
+    key_text = "\n".join([code, code_digest(["ocp/codegen.py"]), cc, *flags, *libs, *link, platform.machine(),
+                          platform.node(), ca.__version__])
     key = hashlib.sha256(key_text.encode()).hexdigest()[:16]
     folder = cache_dir() / "codegen" / f"{name}_{key}"
     target = folder / (f"lib{name}.so" if kind == "so" else name)
-    if target.exists():
-        return target
-    folder.mkdir(parents=True, exist_ok=True)
-    src = folder / f"{name}.c"
-    src.write_text(code)
-    fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=".build-")
-    os.close(fd)
+    try:
+        private_folder(folder.parent)
+        private_folder(folder)
+        if _verified(target):
+            return target
+        src = atomic_write(folder / f"{name}.c", lambda p: p.write_text(code))  # not torn by a concurrent build
+        fd, tmp_name = tempfile.mkstemp(dir=folder, prefix=".build-")
+        os.close(fd)
+    except OSError as exc:
+        note(f"cannot use the cache folder {folder.parent} for generated C ({exc.strerror or exc}); "
+             "using the Python path")
+        return None
     tmp = Path(tmp_name)
     cmd = [cc, *flags, f"-I{inc}", str(src), *link, "-o", str(tmp)]
     if libs:
@@ -90,7 +144,14 @@ def _build(code: str, name: str, kind: str, libs: Sequence[str], link: Sequence[
     cmd += ["-lm"]
     try:
         _run(cmd, f"compiling {src}")
+        # the digest before the file: a process that finds the new file finds its digest too
+        write_record(target.with_name(target.name + ".json"),
+                     {"file": target.name, "sha256_of_file": file_digest(tmp)})
         tmp.replace(target)  # atomic: a concurrent build of the same key writes the same file
+    except (OSError, BuildError) as exc:
+        why = exc.headline if isinstance(exc, BuildError) else f"cannot write {exc.filename}: {exc.strerror or exc}"
+        note(f"{why}; using the Python path for {name}")
+        return None
     finally:
         tmp.unlink(missing_ok=True)
     return target

@@ -1,10 +1,21 @@
-"""Generated C: cached by the code's hash, the same values as CasADi, and the timing program."""
+"""Generated C: cached by the code's hash, verified before loading, the same values as CasADi, the timing
+program, and the Python path when no compiler works."""
+
+import dataclasses
+import json
+import os
+import shutil
+import stat
+import subprocess
+import sys
 
 import casadi as ca
 import numpy as np
 import pytest
 
-from ocp import codegen
+from ocp import codegen, steady_state, stored
+from ocp.mpc_rti import mpc_rti_rollout
+from ocp.scenarios import phase_drop
 
 pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
 
@@ -35,3 +46,92 @@ def test_timing_program_times_every_call():
     x0, y0 = np.zeros(3), np.ones(2)
     t = codegen.time_in_c(f, [x0, y0], [[np.full(3, k)] for k in range(9)], carry=[(1, 1)])
     assert t.shape == (10,) and np.all(t > 0) and np.all(t < 0.1)
+
+
+def _check(f: ca.Function, so) -> None:
+    """The library at ``so`` computes ``f`` (loaded here for the first time: ctypes reuses a loaded path)."""
+    cf = codegen.CFunction(f, so)
+    x, y = np.array([0.1, -0.7, 2.0]), np.array([1.5, -3.0])
+    cf.inputs[0][:], cf.inputs[1][:] = x, y
+    assert cf() == 0
+    assert np.allclose(cf.outputs[0], np.asarray(f(x, y)[0]).ravel(), rtol=1e-14, atol=0.0)
+
+
+def _empty_library(path):
+    """A valid shared library without the function's symbols."""
+    src = path.with_suffix(".c")
+    src.write_text("int unrelated(void) { return 1; }\n")
+    subprocess.run([codegen.compiler(), "-shared", "-fPIC", str(src), "-o", str(path)], check=True)
+
+
+@pytest.mark.parametrize("damage", ["tampered", "planted", "truncated", "no symbol", "record edited"])
+def test_a_damaged_or_planted_library_is_refused_before_loading_and_rebuilt(damage, tmp_path, monkeypatch, capfd):
+    """A library is loaded only when its SHA-256 is the one recorded when it was built (the cache folder
+    private to the user): a tampered one (other constants: silently wrong numbers), a planted one (no
+    record), a truncated one (SIGBUS on loading), one without its symbol (AttributeError) and one whose
+    record was edited are refused with one line naming the file, and rebuilt."""
+    monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))
+    gain = 10.0 + ["tampered", "planted", "truncated", "no symbol", "record edited"].index(damage)
+    f = _f(gain)  # a library of its own per case: ctypes would reuse one loaded before by path
+    so = codegen.compile_function(f)
+    record = so.with_name(so.name + ".json")
+    assert stat.S_IMODE((tmp_path / "cache" / "codegen").stat().st_mode) == 0o700
+    assert stat.S_IMODE(so.parent.stat().st_mode) == 0o700
+    if damage == "tampered":
+        shutil.copy(codegen.compile_function(_f(-gain)), so)  # same symbols, other numbers
+    elif damage == "planted":
+        record.unlink()
+    elif damage == "truncated":
+        so.write_bytes(so.read_bytes()[:so.stat().st_size // 3])
+    elif damage == "no symbol":
+        _empty_library(so)
+    else:
+        record.write_text(record.read_text().replace('"sha256_of_file": "', '"sha256_of_file": "0'))
+    capfd.readouterr()
+    assert codegen.compile_function(f) == so
+    err = capfd.readouterr().err
+    assert err.count(f"{so} is not the file built there") == 1 and "rebuilding it" in err
+    _check(f, so)
+    assert codegen.compile_function(f) == so and capfd.readouterr().err == ""  # now sound: reused silently
+
+
+def test_a_cache_folder_of_another_user_is_not_used(tmp_path, monkeypatch, capfd):
+    monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path))
+    (tmp_path / "codegen").mkdir()
+    os.chown(tmp_path / "codegen", 4242, 4242)
+    if (tmp_path / "codegen").stat().st_uid != 4242:
+        pytest.skip("cannot give a folder to another user here")
+    assert codegen.compile_function(_f(20.0)) is None
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and "belongs to another user" in err and "using the Python path" in err
+
+
+def test_a_failing_compiler_gives_the_python_path_with_one_note(tmp_path):
+    """``CC=/bin/false``: ``afe simulate --controller mpc-rti`` runs on the Python path, one note, exit 0."""
+    args = ["simulate", "--controller", "mpc-rti", "--profile", "phase_c:20:60:1.0", "--steps", "80", "--json",
+            "--out", str(tmp_path / "out")]
+    res = subprocess.run([sys.executable, "-m", "afe.cli", *args], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "CC": "/bin/false", "AFE_CACHE_DIR": str(tmp_path / "cache")})
+    assert res.returncode == 0, res.stderr
+    assert res.stderr.startswith("note: the C compiler /bin/false failed (exit 1") and res.stderr.count("\n") == 1
+    assert "using the Python path" in res.stderr
+    assert json.loads(res.stdout)["v_dc_min"] > 4000.0
+
+
+def test_a_cache_folder_that_cannot_be_written_gives_the_python_path_with_one_note(cfg, eta0, monkeypatch, capfd):
+    """A read-only cache folder: the RTI controller and the operating point are computed, not cached, one
+    note each, and the rollout is the Python path's."""
+    monkeypatch.setenv("AFE_CACHE_DIR", "/proc/afe-cache")  # read-only even for root
+    stored.note.cache_clear()  # each note is printed once per process
+    capfd.readouterr()
+    assert codegen.compile_function(_f(30.0)) is None
+    c = cfg.replace(rti=dataclasses.replace(cfg.rti, python_steps=9))  # a configuration not built before
+    tr = mpc_rti_rollout(c, phase_drop(60, 10, 50, 1.0), eta0, oracle=False)
+    assert not bool(tr["c_path"])
+    steady_state._operating_point.cache_clear()
+    assert np.array_equal(steady_state.operating_point(cfg), eta0)
+    notes = capfd.readouterr().err.splitlines()
+    assert len(notes) == 2, notes
+    assert notes[0].startswith("note: cannot use the cache folder /proc/afe-cache/codegen for generated C")
+    assert notes[0].endswith("using the Python path")
+    assert notes[1].startswith("note: cannot write /proc/afe-cache/operating_point_")

@@ -73,6 +73,22 @@ def test_a_model_code_change_recomputes_the_operating_point_and_the_bound(cfg, c
     assert len(solved) == 2 and steady_state.operating_point_path(cfg) == new
 
 
+def test_the_generated_c_is_keyed_by_the_code_that_builds_it(code_copy, tmp_path, monkeypatch):
+    from ocp import codegen
+
+    if codegen.compiler() is None:
+        pytest.skip("no C compiler")
+    import casadi as ca
+
+    monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))
+    x = ca.SX.sym("x")
+    f = ca.Function("keyed", [x], [2 * x])
+    so = codegen.compile_function(f)
+    assert codegen.compile_function(f) == so
+    _edit(code_copy / "ocp" / "codegen.py")
+    assert codegen.compile_function(f) != so
+
+
 def test_a_failed_write_names_the_file_and_leaves_no_temporary_file(tmp_path):
     target = tmp_path / "out" / "result.npz"
 
