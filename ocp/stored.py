@@ -19,6 +19,7 @@ A checksum names accidental damage and hand edits; against another user writing 
 from __future__ import annotations
 
 import ast
+import errno
 import hashlib
 import json
 import os
@@ -33,13 +34,15 @@ import numpy as np
 from .atomic import atomic_write
 from .jsonio import dumps, jsonable
 
-__all__ = ["ROOT", "CHECKSUM", "code_digest", "module_sources", "file_digest", "note", "damaged", "write_record",
+__all__ = ["ROOT", "PACKAGES", "CHECKSUM", "code_digest", "module_sources", "file_digest", "note", "damaged", "write_record",
            "read_record", "save_npz", "npz_problem", "private_folder"]
 
 #: the repository root: source paths are relative to it
 ROOT = Path(__file__).resolve().parent.parent
 #: the key of a record's checksum (SHA-256 of the record without it, :func:`_canonical`)
 CHECKSUM = "sha256"
+#: the project's packages: the imports :func:`module_sources` follows (installed, they sit beside others)
+PACKAGES = ("afe", "compare", "ocp", "rpb")
 #: the files of a folder that results depend on: code, weights and configurations (not the JSON and
 #: markdown records of how a checkpoint was made)
 SOURCE_SUFFIXES = (".py", ".safetensors", ".toml")
@@ -74,7 +77,6 @@ def code_digest(paths: Iterable[str]) -> str:
 
 @lru_cache(maxsize=16)
 def _module_sources(root: Path, module: str) -> tuple[str, ...]:
-    packages = {p.name for p in root.iterdir() if (p / "__init__.py").is_file()}
     seen: dict[str, None] = {}
     todo = [module]
     while todo:
@@ -93,7 +95,7 @@ def _module_sources(root: Path, module: str) -> tuple[str, ...]:
                 origin = ".".join(parts[:len(parts) - node.level + 1] if node.level else [])
                 target = ".".join(filter(None, [origin, node.module or ""]))
                 todo += [target, *(f"{target}.{a.name}" for a in node.names)]  # `from . import x`
-        todo = [t for t in todo if t.split(".")[0] in packages]
+        todo = [t for t in todo if t.split(".")[0] in PACKAGES]
     return tuple(sorted(seen))
 
 
@@ -206,8 +208,8 @@ def private_folder(path: str | Path) -> Path:
     Raises
     ------
     PermissionError
-        naming the folder, when it belongs to another user (its files cannot be trusted) or cannot
-        be created or restricted.
+        with ``filename`` the folder and ``strerror`` the cause, when it belongs to another user (its
+        files cannot be trusted) or cannot be created or restricted.
     """
     path = Path(path)
     try:
@@ -215,13 +217,11 @@ def private_folder(path: str | Path) -> Path:
             if not p.exists():
                 p.mkdir(mode=0o700, exist_ok=True)
         st = path.stat()
-    except OSError as exc:
-        raise PermissionError(f"cannot create folder {path}: {exc.strerror or exc}") from None
-    if hasattr(os, "getuid") and st.st_uid != os.getuid():
-        raise PermissionError(f"folder {path} belongs to another user (uid {st.st_uid}): its files are not used")
-    if stat.S_IMODE(st.st_mode) & 0o077:
-        try:
+        if hasattr(os, "getuid") and st.st_uid != os.getuid():
+            raise PermissionError(errno.EPERM, f"it belongs to another user (uid {st.st_uid}): its files are not used",
+                                  str(path))
+        if stat.S_IMODE(st.st_mode) & 0o077:
             path.chmod(0o700)
-        except OSError as exc:
-            raise PermissionError(f"cannot make folder {path} private: {exc.strerror or exc}") from None
+    except OSError as exc:
+        raise PermissionError(exc.errno, exc.strerror or str(exc), str(path)) from None
     return path
