@@ -18,11 +18,11 @@ A checksum names accidental damage and hand edits; against another user writing 
 
 from __future__ import annotations
 
-import ast
 import errno
 import hashlib
 import json
 import os
+import re
 import stat
 import sys
 from functools import lru_cache
@@ -75,6 +75,10 @@ def code_digest(paths: Iterable[str]) -> str:
     return _code_digest(ROOT, tuple(paths))
 
 
+#: ``from X import Y`` (Y possibly in parentheses over several lines) and ``import X``, at any indentation
+_IMPORT = re.compile(r"^[ \t]*from[ \t]+([.\w]+)[ \t]+import[ \t]+(\([^)]*\)|[^\n]*)|^[ \t]*import[ \t]+([^\n]*)", re.M)
+
+
 @lru_cache(maxsize=16)
 def _module_sources(root: Path, module: str) -> tuple[str, ...]:
     seen: dict[str, None] = {}
@@ -87,14 +91,17 @@ def _module_sources(root: Path, module: str) -> tuple[str, ...]:
             continue
         seen[str(path.relative_to(root))] = None
         package = name if path.name == "__init__.py" else name.rpartition(".")[0]
-        for node in ast.walk(ast.parse(path.read_bytes(), str(path))):  # imports inside functions too
-            if isinstance(node, ast.Import):
-                todo += [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom):
-                parts = package.split(".")
-                origin = ".".join(parts[:len(parts) - node.level + 1] if node.level else [])
-                target = ".".join(filter(None, [origin, node.module or ""]))
-                todo += [target, *(f"{target}.{a.name}" for a in node.names)]  # `from . import x`
+        # a text scan, not ast (10 times faster): an import-like line in a docstring only adds a file
+        for origin, names, plain in _IMPORT.findall(path.read_text()):
+            if plain:
+                todo += [n.split()[0] for n in plain.split("#")[0].split(",") if n.strip()]
+                continue
+            level = len(origin) - len(origin.lstrip("."))
+            parts = package.split(".")
+            target = ".".join(filter(None, [*(parts[:len(parts) - level + 1] if level else []), origin.lstrip(".")]))
+            listed = names.split("#")[0].strip("()")
+            todo += [target, *(f"{target}.{n.split()[0]}" for n in re.split(r"[,\s]*\n[\s,]*|,", listed)
+                               if n.strip() and not n.strip().startswith("#"))]  # `from . import x`
         todo = [t for t in todo if t.split(".")[0] in PACKAGES]
     return tuple(sorted(seen))
 
