@@ -8,12 +8,13 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from tqdm import tqdm
 
 from afe.common import MAX_ITERATIONS, add_common, bounded_int, config_from, out_dir, output_dir, print_json, refuse_overwrite
 from ocp import jsonio
 from ocp.atomic import atomic_write
-from ocp.params import dumps_config, load_config, save_config
+from ocp.params import Config, ConfigError, ControllerParams, dumps_config, load_config, save_config
 from ocp.pi_optimize import LOOP_GAINS, OptimizeSettings, margin_rows, optimize_gains, set_costs
 from ocp.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
 
@@ -77,7 +78,10 @@ def run(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         # python-control warns about its own poly-method conditioning; we use the frequency response
         warnings.simplefilter("ignore", UserWarning)
-        analysis = analyse(cfg)
+        try:
+            analysis = analyse(cfg)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:  # e.g. infs from a gain of 1e300
+            raise ConfigError(_not_analysable(args.check or args.config, cfg, exc)) from None
     report = analysis.report
     bad = unstable_loops(analysis)
     report["unstable_loops"] = bad
@@ -102,6 +106,24 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         print(f"{args.check}: all loops stable")
     return 0
+
+
+#: gains this many times the paper's (or fewer) are named when the linearisation fails
+_FAR = 1e6
+
+
+def _not_analysable(path: str | None, cfg: Config, exc: Exception) -> str:
+    """Why the gains of ``path`` cannot be analysed, naming the gains far from the paper's and their loops."""
+    preset = ControllerParams()
+    far = []
+    for loop, names in LOOP_GAINS.items():
+        for k in names:
+            v, ref = getattr(cfg.controller, k), getattr(preset, k)
+            if ref and not 1 / _FAR <= abs(v / ref) <= _FAR:
+                far.append(f"{k} = {v:g} in the {loop} loop ({abs(v / ref):.3g} times the paper's)")
+    where = path or "the configuration"
+    return (f"{where}: the closed loop cannot be linearised with these gains ({type(exc).__name__}: {exc})"
+            + (f": {'; '.join(far)}" if far else "; check the [controller] gains"))
 
 
 def _num(x: Any, fmt: str = ".4g") -> str:
@@ -169,14 +191,20 @@ def run_optimize(args: argparse.Namespace) -> int:
                disable=args.json)
 
     refused = [0]
+    finished: list[dict[str, Any]] = []
 
     def progress(row: dict[str, Any]) -> None:
+        finished.append(row)
         refused[0] += bool(row["refused"])
         bar.update()
         bar.set_postfix(cost=f"{row['train_cost']:.3g}", nom_v=f"{row['nominal_v']:.2f}",
                         nom_w=f"{row['nominal_w']:.2f}", lr=f"{row['lr']:.2g}", refused=refused[0])
 
-    res = optimize_gains(cfg, settings, progress)
+    try:
+        res = optimize_gains(cfg, settings, progress)
+    except KeyboardInterrupt as exc:  # Ctrl-C or SIGTERM: keep the finished iterations, and say what is kept
+        bar.close()
+        raise type(exc)(_keep_iterations(out / "interrupted.json", settings, finished)) from None
     bar.close()
     tuned = cfg.replace(controller=res.controller)
     before, after = _analysis(cfg), _analysis(tuned)
@@ -208,6 +236,16 @@ def run_optimize(args: argparse.Namespace) -> int:
         print(format_optimize(summary))
         print(f"wrote {gains_path}\nwrote {summary_path}")
     return 0
+
+
+def _keep_iterations(path: Path, settings: OptimizeSettings, finished: list[dict[str, Any]]) -> str:
+    """Write the iterations an interrupted ``--optimize`` finished to ``path``; what was kept, in words."""
+    if not finished:
+        return "no iteration had finished; nothing was written"
+    atomic_write(path, lambda tmp: tmp.write_text(jsonio.dumps(
+        {"interrupted_after": len(finished), "iterations": settings.iterations, "history": finished}, indent=1)))
+    return (f"the {len(finished)} finished of {settings.iterations} iterations (objective and gain multipliers "
+            f"each) are kept in {path}; no gains.toml was written (it is written when the optimization ends)")
 
 
 def format_optimize(s: dict[str, Any]) -> str:

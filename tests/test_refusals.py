@@ -180,3 +180,62 @@ def test_json_stdout_is_the_document_alone_whatever_prints(tmp_path):
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["v_dc_min"] > 4999.0
     assert "a C library writes to fd 1" in res.stderr and "a note printed to stdout" in res.stderr
+
+
+def test_tune_check_names_the_file_the_gain_and_the_loop_of_a_huge_gain(tmp_path, capsys):
+    path = tmp_path / "gains.toml"
+    path.write_text("[controller]\nK_Pv = -1e300\n")
+    assert main(["tune", "--check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and str(path) in err and "K_Pv = -1e+300 in the dc loop" in err
+    path.write_text("[controller]\nK_Pv = -inf\n")
+    assert main(["tune", "--check", str(path)]) == 2
+    assert "controller.K_Pv = -inf is invalid: must be finite" in capsys.readouterr().err
+
+
+def test_an_interrupted_optimization_keeps_its_finished_iterations(tmp_path, monkeypatch, capsys):
+    import afe.cmd_tune
+
+    rows = [{"iteration": i, "objective": 1.0 / (i + 1), "train_cost": 1.0, "nominal_v": 0.0, "nominal_w": 0.0,
+             "lr": 0.1, "refused": False, "multipliers": {"K_Pv": 1.0 + i}} for i in range(2)]
+
+    def interrupted(cfg, settings, progress):
+        for row in rows:
+            progress(row)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(afe.cmd_tune, "optimize_gains", interrupted)
+    out = tmp_path / "t"
+    assert main(["tune", "--optimize", "--iterations", "5", "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err == (f"afe tune: interrupted; the 2 finished of 5 iterations (objective and gain multipliers each) "
+                   f"are kept in {out / 'interrupted.json'}; no gains.toml was written (it is written when the "
+                   "optimization ends)")
+    assert json.loads((out / "interrupted.json").read_text())["history"] == rows
+    assert not (out / "gains.toml").exists()
+
+
+def test_a_retry_completes_the_incomplete_top_level_report(tmp_path, monkeypatch, capsys):
+    import ocp.pi_variants
+
+    cfg = tmp_path / "short.toml"
+    cfg.write_text("[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n")
+    out = tmp_path / "rep"
+    argv = ["compare", "--config", str(cfg), "--controllers", "base,pi-ff", "--scenarios", "heldout:0",
+            "--workers", "1", "--out", str(out), "--no-progress"]
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a transient failure")
+
+    real = ocp.pi_variants.run_pi_ff
+    monkeypatch.setattr(ocp.pi_variants, "run_pi_ff", broken)
+    assert main(argv) == 1
+    assert "**1 runs failed**" in (out / "report.md").read_text()
+    monkeypatch.setattr(ocp.pi_variants, "run_pi_ff", real)
+    assert main(argv) == 0  # the retry the message asks for
+    report = (out / "report.md").read_text()
+    assert "runs failed" not in report and "1 runs computed, 1 resumed" in report
+    assert not list((out / "runs").glob("*/report.md"))
+    # a complete report is kept: the next run writes into its run folder
+    assert main(argv) == 0
+    assert (out / "report.md").read_text() == report and list((out / "runs").glob("*/report.md"))
