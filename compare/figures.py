@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from ocp.closed_loop import SIGNALS, STATES  # noqa: E402
+from ocp.closed_loop import SIGNALS, STATES, i_g_norm  # noqa: E402
 from ocp.atomic import atomic_write  # noqa: E402
 from ocp.params import Config  # noqa: E402
 
@@ -66,7 +66,7 @@ def fig_ig(trajs: Trajs, cfg: Config, path: Path) -> Path:
     for name, tr in sorted(trajs.items(), key=lambda kv: kv[0] != ref):
         eta = tr["eta"]
         faint = name == ref and len(trajs) > 1
-        ax.plot(_time(len(eta), cfg), np.hypot(eta[:, 2], eta[:, 3]), lw=0.7, alpha=0.45 if faint else 1.0,
+        ax.plot(_time(len(eta), cfg), i_g_norm(eta), lw=0.7, alpha=0.45 if faint else 1.0,
                 **_style(name))
     ax.axhline(cfg.drive.i_max, color="r", ls="--", lw=0.8, label="i_max")
     ax.set(xlabel="t [s]", ylabel="|i_g| [A]")
@@ -153,7 +153,7 @@ def fig_bound_traces(trajs: Trajs, cfg: Config, path: Path) -> Path:
         eta = tr["eta"]
         t = _time(len(eta), cfg)
         axes[0].plot(t, eta[:, 1], lw=0.9, **_style(name))
-        axes[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.6, **_style(name))
+        axes[1].plot(t, i_g_norm(eta), lw=0.6, **_style(name))
     axes[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12)
     axes[1].axhline(p.i_max, color="r", ls="--", lw=0.8, label="i_max")
     # fixed ranges, so that one controller's blow-up does not flatten the others

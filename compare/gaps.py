@@ -8,12 +8,11 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from ocp.bounds import BOUND_MARGIN
+
 from . import controllers as registry
 
-__all__ = ["BOUND_MARGIN", "bound_gaps", "bound_check"]
-
-#: a controller is below the bound when its cost is lower by more than this (ocp.bounds.check_bound)
-BOUND_MARGIN = 1e-12
+__all__ = ["bound_gaps", "bound_check"]
 
 
 def bound_gaps(records: list[dict[str, Any]]) -> dict[str, dict[str, tuple[float, float]]]:

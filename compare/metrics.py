@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ocp.closed_loop import SIGNALS
+from ocp.closed_loop import SIGNALS, i_g_norm
 from ocp.metrics import STEP_TIME_KEYS, longest_run, step_time_summary, trajectory_metrics
 from ocp.params import Config
 
@@ -51,7 +51,7 @@ def protection_trips(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, int 
         hits = np.flatnonzero(over)
         return int(hits[0]) + 1 if hits.size else None
 
-    steps = {"trip_step_i_g": first(np.hypot(eta[:, 2], eta[:, 3]) > lim.i_trip * p.i_max),
+    steps = {"trip_step_i_g": first(i_g_norm(eta) > lim.i_trip * p.i_max),
              "trip_step_v_dc": first(eta[:, 1] > lim.v_dc_trip * p.v_ref)}
     hit = [s for s in steps.values() if s is not None]
     return {"tripped": int(bool(hit)), "trip_step": min(hit) if hit else None, **steps}
@@ -147,7 +147,7 @@ def residual(traj: dict[str, np.ndarray], base: dict[str, np.ndarray], cfg: Conf
     return {
         "residual_v_dc_peak": float(np.abs(diff[after + 1:, 1]).max()),
         "residual_v_dc": float(np.abs(diff[last, 1]).max()),
-        "residual_i_g": float(np.hypot(diff[last, 2], diff[last, 3]).max()),
+        "residual_i_g": float(i_g_norm(diff[last]).max()),
         "residual_rel": float((np.abs(diff[last]) / scale).max()),
     }
 
@@ -196,7 +196,7 @@ def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int,
     """
     p = cfg.drive
     out = trajectory_metrics(traj, cfg)
-    i_norm = np.hypot(traj["eta"][1:, 2], traj["eta"][1:, 3])
+    i_norm = i_g_norm(traj["eta"][1:])
     out["longest_above_i_max"] = float(longest_run(i_norm > p.i_max) * p.h)
     out.update(protection_trips(traj, cfg))
     if fault is not None:

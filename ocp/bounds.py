@@ -38,7 +38,7 @@ from .steady_state import cache_dir, initial_state
 from .stored import (code_digest, damaged, module_sources, npz_problem, private_folder, read_record, save_npz,
                      write_record)
 
-__all__ = ["SOURCES", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
+__all__ = ["SOURCES", "BOUND_MARGIN", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
            "timing_summary"]
 
 #: the code a bound depends on (:func:`ocp.stored.module_sources`: this module and what it imports,
@@ -48,6 +48,8 @@ SOURCES = "ocp.bounds"
 _K_M = SIGNALS.index("m_a")
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
+#: a controller is below the bound when its cost is lower than the bound's by more than this (rounding)
+BOUND_MARGIN = 1e-12
 
 
 def default_cache() -> Path:
@@ -246,7 +248,7 @@ def solve_bound(cfg: Config, profile: Profile, guess: dict[str, np.ndarray] | No
 
 
 def check_bound(cfg: Config, profile: Profile, record: dict[str, Any], runs: dict[str, tuple[float, Any]],
-                margin: float = 1e-12) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
+                margin: float = BOUND_MARGIN) -> tuple[dict[str, Any], dict[str, np.ndarray] | None]:
     """The bound of ``profile`` against the controllers' replayed costs; re-solved where one beats it.
 
     Parameters

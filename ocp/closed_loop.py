@@ -17,12 +17,20 @@ from .params import ENVELOPE, Config
 from .pi_cascade import norm2, pi_cascade
 from .plant import plant_step
 
-__all__ = ["STATES", "SIGNALS", "DivergedError", "check_envelope", "step", "closed_loop_function",
+__all__ = ["STATES", "SIGNALS", "I_A", "I_B", "i_g_norm", "DivergedError", "check_envelope", "step",
+           "closed_loop_function",
            "signals_function", "simulate", "torch_step", "torch_rows", "torch_signals"]
 
 STATES = ("w", "v_dc", "i_a", "i_b", "xi_w", "i_dc", "xi_d", "xi_q", "e_f", "i_f")
 SIGNALS = ("tau_m", "m_a", "m_b", "mb_a", "mb_b", "m_norm_raw", "i_ref_a", "i_ref_b", "p_ref",
            "v_norm", "i_norm", "p_max")
+#: indices of the grid current ``i_g`` (alpha, beta) in ``eta``
+I_A, I_B = STATES.index("i_a"), STATES.index("i_b")
+
+
+def i_g_norm(eta: np.ndarray) -> np.ndarray:
+    """``|i_g|`` of states ``eta`` (..., 10), or of differences of states: shape (...), A."""
+    return np.hypot(eta[..., I_A], eta[..., I_B])
 
 
 def step(eta: list[Any], u: list[Any], d: list[Any], cfg: Config, ops: Ops) -> tuple[list[Any], list[Any]]:
@@ -33,7 +41,7 @@ def step(eta: list[Any], u: list[Any], d: list[Any], cfg: Config, ops: Ops) -> t
                                    d[0], d[1], d[2], p)
     eta_next = [w, v_dc, i_a, i_b, out.xi_w, out.i_dc, out.xi_d, out.xi_q, out.e_f, out.i_f]
     signals = [out.tau_m, out.m_a, out.m_b, out.mb_a, out.mb_b, out.m_norm_raw, out.i_ref_a,
-               out.i_ref_b, out.p_ref, out.v_norm, norm2(ops, eta[2], eta[3]), out.p_max]
+               out.i_ref_b, out.p_ref, out.v_norm, norm2(ops, eta[I_A], eta[I_B]), out.p_max]
     return eta_next, signals
 
 
@@ -70,7 +78,8 @@ def _signals_map(cfg: Config, n: int) -> ca.Function:
 
 
 class DivergedError(ValueError):
-    """A simulated state became non-finite or left the physical envelope (:data:`ocp.params.ENVELOPE`)."""
+    """A run diverged: a simulated state became non-finite or left the physical envelope
+    (:data:`ocp.params.ENVELOPE`), or a training loss became NaN or infinite (:mod:`rpb.train`)."""
 
 
 def check_envelope(cfg: Config, eta: np.ndarray, d: np.ndarray | None = None, u: np.ndarray | None = None) -> None:
@@ -83,7 +92,7 @@ def check_envelope(cfg: Config, eta: np.ndarray, d: np.ndarray | None = None, u:
     eta = np.asarray(eta)
     v_dc, w = eta[:, 1], eta[:, 0]
     with np.errstate(over="ignore", invalid="ignore"):
-        i_g = np.hypot(eta[:, 2], eta[:, 3])
+        i_g = i_g_norm(eta)
         bad = ~np.isfinite(eta).all(axis=1) | (v_dc < 0.0) | (v_dc > e.v_dc_max * p.v_ref) \
             | (i_g > e.i_g_max * p.i_max) | (np.abs(w) > e.w_max * p.w_ref)
     if not bad.any():

@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .atomic import atomic_write  # noqa: E402
-from .closed_loop import SIGNALS  # noqa: E402
+from .closed_loop import SIGNALS, i_g_norm  # noqa: E402
 from .params import Config  # noqa: E402
 
 __all__ = ["plot_trajectories"]
@@ -27,7 +27,7 @@ def plot_trajectories(trajs: dict[str, dict[str, np.ndarray]], cfg: Config, path
         eta = tr["eta"]
         t = np.arange(eta.shape[0]) * p.h
         ax[0].plot(t, eta[:, 1], lw=1, label=label)
-        ax[1].plot(t, np.hypot(eta[:, 2], eta[:, 3]), lw=0.8, label=label)
+        ax[1].plot(t, i_g_norm(eta), lw=0.8, label=label)
         if "signals" in tr:
             s = tr["signals"]
             ax[2].plot(t[:-1], np.hypot(s[:, k_m], s[:, k_m + 1]), lw=0.8, label=label)

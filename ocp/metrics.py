@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .backends import NUMPY
-from .closed_loop import SIGNALS, check_envelope
+from .closed_loop import SIGNALS, check_envelope, i_g_norm
 from .loss import stage_terms
 from .params import Config
 
@@ -37,7 +37,7 @@ def trajectory_metrics(traj: dict[str, np.ndarray], cfg: Config) -> dict[str, fl
     p = cfg.drive
     eta = traj["eta"][1:]
     v_dc, w = eta[:, 1], eta[:, 0]
-    i_norm = np.hypot(eta[:, 2], eta[:, 3])
+    i_norm = i_g_norm(eta)
     outside = (v_dc < p.v_min) | (v_dc > p.v_max)
     nom, bv, bi = stage_terms(v_dc, i_norm, cfg, NUMPY)
     w0 = traj["eta"][0, 0]

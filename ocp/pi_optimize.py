@@ -51,7 +51,7 @@ import casadi as ca
 import numpy as np
 
 from .backends import CASADI
-from .closed_loop import step
+from .closed_loop import I_A, I_B, step
 from .loss import stage_loss
 from .params import Config, ConfigError, ControllerParams
 from .pi_cascade import norm2
@@ -228,7 +228,7 @@ def batch_cost(cfg: Config, names: tuple[str, ...], steps: int, batch: int) -> c
     view = SimpleNamespace(drive=p, controller=_Gains(c, values), loss=cfg.loss)
     x, d = ca.SX.sym("x", 13), ca.SX.sym("d", 3)
     nxt, _ = step([x[k] for k in range(10)], [0.0, 0.0], [d[0], d[1], d[2]], view, CASADI)
-    acc = [x[10] + stage_loss(nxt[1], norm2(CASADI, nxt[2], nxt[3]), view, CASADI),
+    acc = [x[10] + stage_loss(nxt[1], norm2(CASADI, nxt[I_A], nxt[I_B]), view, CASADI),
            x[11] + (nxt[1] / p.v_ref - 1.0) ** 2,
            x[12] + (nxt[0] / p.w_ref - 1.0) ** 2]
     f = ca.Function("cost_step", [x, d, theta], [ca.vertcat(*nxt, *acc)])

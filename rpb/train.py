@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
+from ocp.closed_loop import DivergedError
 from ocp.params import Config, ConfigError, config_hash
 from ocp.scenarios import fault_set
 
@@ -50,10 +51,6 @@ INIT_SECTIONS = ("drive", "controller", "rpb")
 #: training precision: float32 runs the compiled step ~1.4x faster than float64 (benchmarks/train_step.py);
 #: checkpoints keep these float32 weights, and the CasADi benchmark evaluates them in float64
 TRAIN_DTYPE = torch.float32
-
-
-class DivergedError(ValueError):
-    """The training loss became NaN or infinite."""
 
 
 @dataclass(frozen=True)
