@@ -59,7 +59,7 @@ class Controller:
     style : matplotlib keyword arguments of its lines, as ``((key, value), ...)``
     costly : True: it runs only on ``afe compare --costly-scenarios``
     options : runner keywords the command line may set (``--option NAME.KEY=VALUE``)
-    depends : paths (files or folders, relative to the repository root) its results depend on;
+    depends : paths (files or folders, relative to :data:`ROOT`) its results depend on;
         their contents enter the run key of ``afe compare``
     needs : files inside a package (``"package/path"``, relative to :data:`ROOT`) that must exist for
         it to run, e.g. a shipped checkpoint; an option given on the command line whose value is a

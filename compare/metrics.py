@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from ocp.closed_loop import SIGNALS, i_g_norm
+from ocp.closed_loop import i_g_norm, m_g_norm
 from ocp.metrics import STEP_TIME_KEYS, longest_run, step_time_summary, trajectory_metrics
 from ocp.params import Config
 
@@ -167,8 +167,7 @@ def slice_trajectory(traj: dict[str, np.ndarray], a: int, b: int) -> dict[str, n
 
 def modulation_norm(traj: dict[str, np.ndarray]) -> np.ndarray:
     """(T,) ``|m_g|`` after saturation, from the signals."""
-    k = SIGNALS.index("m_a")
-    return np.hypot(traj["signals"][:, k], traj["signals"][:, k + 1])
+    return m_g_norm(traj["signals"])
 
 
 def scenario_metrics(traj: dict[str, np.ndarray], cfg: Config, fault: tuple[int, int] | None,

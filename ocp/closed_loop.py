@@ -17,7 +17,7 @@ from .params import ENVELOPE, Config
 from .pi_cascade import norm2, pi_cascade
 from .plant import plant_step
 
-__all__ = ["STATES", "SIGNALS", "I_A", "I_B", "i_g_norm", "DivergedError", "check_envelope", "step",
+__all__ = ["STATES", "SIGNALS", "I_A", "I_B", "i_g_norm", "m_g_norm", "DivergedError", "check_envelope", "step",
            "closed_loop_function",
            "signals_function", "simulate", "torch_step", "torch_rows", "torch_signals"]
 
@@ -31,6 +31,12 @@ I_A, I_B = STATES.index("i_a"), STATES.index("i_b")
 def i_g_norm(eta: np.ndarray) -> np.ndarray:
     """``|i_g|`` of states ``eta`` (..., 10), or of differences of states: shape (...), A."""
     return np.hypot(eta[..., I_A], eta[..., I_B])
+
+
+def m_g_norm(signals: np.ndarray) -> np.ndarray:
+    """``|m_g|`` after the saturation, from signals (..., len(SIGNALS)): shape (...), per unit of v_dc."""
+    k = SIGNALS.index("m_a")
+    return np.hypot(signals[..., k], signals[..., k + 1])
 
 
 def step(eta: list[Any], u: list[Any], d: list[Any], cfg: Config, ops: Ops) -> tuple[list[Any], list[Any]]:

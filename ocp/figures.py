@@ -11,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .atomic import atomic_write  # noqa: E402
-from .closed_loop import SIGNALS, i_g_norm  # noqa: E402
+from .closed_loop import i_g_norm, m_g_norm  # noqa: E402
 from .params import Config  # noqa: E402
 
 __all__ = ["plot_trajectories"]
@@ -22,15 +22,13 @@ def plot_trajectories(trajs: dict[str, dict[str, np.ndarray]], cfg: Config, path
     """Four stacked panels for one or more labelled trajectories; writes a PNG."""
     p = cfg.drive
     fig, ax = plt.subplots(4, 1, figsize=(10, 9), sharex=True)
-    k_m = SIGNALS.index("m_a")
     for label, tr in trajs.items():
         eta = tr["eta"]
         t = np.arange(eta.shape[0]) * p.h
         ax[0].plot(t, eta[:, 1], lw=1, label=label)
         ax[1].plot(t, i_g_norm(eta), lw=0.8, label=label)
         if "signals" in tr:
-            s = tr["signals"]
-            ax[2].plot(t[:-1], np.hypot(s[:, k_m], s[:, k_m + 1]), lw=0.8, label=label)
+            ax[2].plot(t[:-1], m_g_norm(tr["signals"]), lw=0.8, label=label)
         ax[3].plot(t, eta[:, 0], lw=1, label=label)
     ax[0].axhspan(p.v_min, p.v_max, color="g", alpha=0.12, label="band")
     ax[0].axhline(p.v_low, color="r", ls=":", lw=0.8, label=f"{p.v_low:.0f} V")
