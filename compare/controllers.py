@@ -27,6 +27,7 @@ import numpy as np
 
 from ocp.closed_loop import simulate
 from ocp.params import Config
+from ocp import stored
 from ocp.scenarios import Profile, disturbance
 
 __all__ = ["Controller", "KINDS", "REGISTRY", "ROOT", "register", "get", "select", "one", "runner", "reference",
@@ -34,8 +35,9 @@ __all__ = ["Controller", "KINDS", "REGISTRY", "ROOT", "register", "get", "select
 
 #: the folder that holds the packages (``ocp``, ``rpb``, ``compare``, ``afe``), against which ``depends`` and
 #: ``needs`` are resolved: the repository root in a checkout or an editable install, ``site-packages`` in an
-#: installed wheel (which holds every file a controller needs: ``pyproject.toml``'s package data)
-ROOT = Path(__file__).resolve().parent.parent
+#: installed wheel (which holds every file a controller needs: ``pyproject.toml``'s package data); the one
+#: root of :mod:`ocp.stored`, against which the run key hashes the ``depends``
+ROOT = stored.ROOT
 #: what a controller is, by ``kind``
 KINDS = {
     "reference": "the PI cascade alone (u = 0): the base every other controller is compared with",
