@@ -71,7 +71,8 @@ def run_key(cfg: Config, options: dict[str, dict[str, Any]] | None = None) -> st
     other with its value.
     """
     h = hashlib.sha256(config_hash(cfg, tuple(cfg.to_dict())).encode())
-    h.update(code_digest([*CORE_FILES, *(d for c in registry.REGISTRY.values() for d in c.depends)]).encode())
+    h.update(code_digest([*CORE_FILES, *(d for c in registry.REGISTRY.values() for d in c.depends)],
+                         registry.ROOT).encode())
     for name, opts in sorted((options or {}).items()):
         for k, v in sorted(opts.items()):
             h.update(f"{name}.{k}={v}".encode())

@@ -35,7 +35,7 @@ from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
 from .params import Config
 from .scenarios import Profile, disturbance
 from .steady_state import cache_dir, initial_state
-from .stored import (code_digest, damaged, module_sources, npz_problem, private_folder, read_record, save_npz,
+from .stored import (damaged, module_digest, npz_problem, private_folder, read_record, save_npz,
                      write_record)
 
 __all__ = ["SOURCES", "bound_key", "fault_windows", "solve_bound", "check_bound", "bound_profiles", "load_trajectory", "default_cache",
@@ -65,7 +65,7 @@ def _profile_dict(profile: Profile) -> dict[str, Any]:
 
 def bound_key(cfg: Config, profile: Profile) -> str:
     """Cache key (16 hex digits) of the bound of ``profile`` under ``cfg`` and the code of :data:`SOURCES`."""
-    data = {"code": code_digest(module_sources(SOURCES)), "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
+    data = {"code": module_digest(SOURCES), "config": {k: v for k, v in cfg.to_dict().items() if k in SECTIONS},
             "profile": {k: v for k, v in _profile_dict(profile).items() if k != "name"}}
     return hashlib.sha256(json.dumps(data, sort_keys=True, allow_nan=False).encode()).hexdigest()[:16]
 

@@ -29,7 +29,7 @@ from .closed_loop import DivergedError, check_envelope, closed_loop_function, si
 from .frames import rotate_currents
 from .params import Config, ConfigError, config_hash
 from .scenarios import Profile, balanced, disturbance
-from .stored import code_digest, damaged, module_sources, note, private_folder, read_record, write_record
+from .stored import damaged, module_digest, note, private_folder, read_record, write_record
 
 __all__ = ["NEWTON_MAX_ITER", "SOURCES", "dq_map_function", "nominal_disturbance", "analytic_guess", "dq_fixed_point",
            "operating_point", "operating_point_path", "initial_state", "cache_dir"]
@@ -121,7 +121,7 @@ def _solve(cfg: Config) -> np.ndarray:
 def operating_point_path(cfg: Config) -> Path:
     """The cache file of the operating point of ``cfg``: keyed by its ``drive`` and ``controller`` sections
     and the content of the code that computes it (:data:`SOURCES`)."""
-    key = hashlib.sha256(f"{config_hash(cfg, ('drive', 'controller'))}:{code_digest(module_sources(SOURCES))}"
+    key = hashlib.sha256(f"{config_hash(cfg, ('drive', 'controller'))}:{module_digest(SOURCES)}"
                          .encode()).hexdigest()[:16]
     return cache_dir() / f"operating_point_{key}.json"
 

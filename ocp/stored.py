@@ -4,7 +4,8 @@ Every cache and run folder of the project goes through this module:
 
 - :func:`code_digest` hashes the source files a result depends on (the suite's run key, the
   operating point, the OCP bounds, generated C), so that a changed model never reuses a stale
-  result; :func:`module_sources` lists the files of a module and of every project module it imports;
+  result; :func:`module_sources` lists the files of a module and of every project module it imports,
+  :func:`module_digest` hashes them;
 - :func:`write_record` stores a JSON record with the SHA-256 of its content and :func:`save_npz`
   an ``.npz`` whose SHA-256 it returns (to be kept in the record that points to it), both
   atomically (:mod:`ocp.atomic`);
@@ -34,7 +35,7 @@ import numpy as np
 from .atomic import atomic_write
 from .jsonio import dumps, jsonable
 
-__all__ = ["ROOT", "PACKAGES", "CHECKSUM", "code_digest", "module_sources", "file_digest", "note", "damaged", "write_record",
+__all__ = ["ROOT", "PACKAGES", "CHECKSUM", "code_digest", "module_sources", "module_digest", "file_digest", "note", "damaged", "write_record",
            "read_record", "save_npz", "npz_problem", "private_folder"]
 
 #: the repository root: source paths are relative to it
@@ -57,22 +58,15 @@ def _files(path: Path) -> Iterator[Path]:
         yield path
 
 
-@lru_cache(maxsize=64)
-def _code_digest(root: Path, paths: tuple[str, ...]) -> str:
+def code_digest(paths: Iterable[str], root: Path | None = None) -> str:
+    """SHA-256 (hex) of the files at ``paths`` (relative to ``root``, default :data:`ROOT`; a folder
+    stands for its ``.py``, ``.safetensors`` and ``.toml`` files), names and contents, as they are now."""
+    root = ROOT if root is None else Path(root)
     h = hashlib.sha256()
     for p in (f for rel in dict.fromkeys(paths) for f in _files(root / rel)):
         h.update(str(p.relative_to(root)).encode())
         h.update(p.read_bytes())
     return h.hexdigest()
-
-
-def code_digest(paths: Iterable[str]) -> str:
-    """SHA-256 (hex) of the files at ``paths`` (relative to :data:`ROOT`; a folder stands for its
-    ``.py``, ``.safetensors`` and ``.toml`` files), names and contents.
-
-    Computed once per process: a process runs the code it imported, whatever changes on disk later.
-    """
-    return _code_digest(ROOT, tuple(paths))
 
 
 #: ``from X import Y`` (Y possibly in parentheses over several lines) and ``import X``, at any indentation
@@ -110,6 +104,19 @@ def module_sources(module: str) -> tuple[str, ...]:
     """Paths (relative to :data:`ROOT`) of ``module`` (dotted name) and of every project module it
     imports, transitively (read from the source, imports inside functions included)."""
     return _module_sources(ROOT, module)
+
+
+@lru_cache(maxsize=16)
+def _module_digest(root: Path, module: str) -> str:
+    return code_digest(_module_sources(root, module), root)
+
+
+def module_digest(module: str) -> str:
+    """:func:`code_digest` of :func:`module_sources` (``module``): the key of what that module computes.
+
+    Once per process: a process runs the code it imported, whatever changes on disk later.
+    """
+    return _module_digest(ROOT, module)
 
 
 def file_digest(path: str | Path) -> str:

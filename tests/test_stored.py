@@ -22,7 +22,7 @@ def code_copy(tmp_path, monkeypatch):
     shutil.copytree(stored.ROOT / "ocp", root / "ocp", ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setattr(stored, "ROOT", root)
     yield root
-    stored._code_digest.cache_clear()  # the digests of the copy, whose folder goes away
+    stored._module_digest.cache_clear()  # the digests of the copy, whose folder goes away
     stored._module_sources.cache_clear()
     steady_state._operating_point.cache_clear()  # what was computed with them
 
@@ -30,7 +30,7 @@ def code_copy(tmp_path, monkeypatch):
 def _edit(path):
     """A change of the model code (the DC-link leakage times 20, as in issue 23, or any other)."""
     path.write_text(path.read_text() + "\nLEAKAGE_FACTOR = 20.0\n")
-    stored._code_digest.cache_clear()  # a new process: the digest is computed once per process
+    stored._module_digest.cache_clear()  # a new process: the digest is computed once per process
 
 
 def test_the_code_of_a_result_is_its_module_and_every_project_module_it_imports():
