@@ -18,7 +18,6 @@ from compare.plan import parse_options
 from compare.suite import run_key
 from ocp.closed_loop import simulate
 from ocp.params import ConfigError, load_config
-from ocp import stored
 from ocp.scenarios import disturbance
 
 SHORT = "[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n"
@@ -74,14 +73,13 @@ def test_a_registered_controller_runs_through_the_suite_and_the_report(
 def test_the_run_key_follows_the_registry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A registered controller's ``depends`` enter the key: registering it, or editing its code, changes it."""
     cfg = load_config(None)
-    monkeypatch.setattr(stored, "ROOT", tmp_path)
+    monkeypatch.setattr(registry, "ROOT", tmp_path)
     (tmp_path / "dep.py").write_text("x = 1\n")
     before = run_key(cfg)
     monkeypatch.setitem(registry.REGISTRY, "zero", registry.Controller("zero", "x:y", "z", depends=("dep.py",),
                                                                               kind="plug-in"))
     registered = run_key(cfg)
     (tmp_path / "dep.py").write_text("x = 2\n")
-    stored._code_digest.cache_clear()  # a new process: the code is hashed once per process
     edited = run_key(cfg)
     assert len({before, registered, edited}) == 3
     assert run_key(cfg, {"zero": {"k": "1"}}) != edited
@@ -92,7 +90,7 @@ def test_the_run_key_reads_code_weights_and_configs_not_records(tmp_path: Path,
     """In a folder of ``depends``, a checkpoint's weights or TOML change the key; its JSON facts and its
     README (how it was made) do not, so that writing them down after a run keeps that run's key."""
     cfg = load_config(None)
-    monkeypatch.setattr(stored, "ROOT", tmp_path)
+    monkeypatch.setattr(registry, "ROOT", tmp_path)
     for name, text in (("w.safetensors", "a"), ("w.toml", "a = 1\n"), ("w.json", "{}"), ("README.md", "a")):
         (tmp_path / "ck" / name).parent.mkdir(exist_ok=True)
         (tmp_path / "ck" / name).write_text(text)
@@ -101,11 +99,9 @@ def test_the_run_key_reads_code_weights_and_configs_not_records(tmp_path: Path,
     key = run_key(cfg)
     (tmp_path / "ck" / "w.json").write_text('{"trained": "again"}')
     (tmp_path / "ck" / "README.md").write_text("b")
-    stored._code_digest.cache_clear()  # a new process: the code is hashed once per process
     assert run_key(cfg) == key
     for name in ("w.safetensors", "w.toml"):
         (tmp_path / "ck" / name).write_text("changed = 2\n")
-        stored._code_digest.cache_clear()
         assert run_key(cfg) != key
         key = run_key(cfg)
 
