@@ -11,7 +11,10 @@ other in this process:
 - Ipopt NMPC (``mpc``, causal) on its first ``--mpc-steps`` steps (default 600: 300 before the
   fault and 300 into it; a full run takes minutes);
 - ``mpc-rti`` (causal) for each horizon of ``--horizons``: the closed loop on the C path, with
-  the Python path timed on the same steps (``rti.python_steps`` = all).
+  the Python path timed on the same steps (``rti.python_steps`` = all); in C without Python the whole
+  step, the feedback phase alone (the latency from the measurement to ``u``: the QP at the new initial
+  state, on the memories the whole step carried, first ``--feedback-steps`` steps) and the preparation
+  (the whole step minus the feedback, per step).
 
 "C" is the generated code called from Python through ``ctypes`` (what the suite measures; for
 ``mpc-rti`` each step's time is the least of its timing in the loop and ``rti.timing_replays`` replays);
@@ -40,6 +43,7 @@ from ocp import codegen
 from ocp.backends import CASADI
 from ocp.metrics import step_time_summary, trajectory_metrics
 from ocp.mpc import mpc_rollout
+from ocp.grid_predictor import sequence_estimates
 from ocp.mpc_rti import mpc_rti_rollout, rti_controller
 from ocp.params import Config
 from ocp.pi_cascade import pi_cascade
@@ -86,6 +90,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--horizons", default="10,20,40", help="mpc-rti horizons (default 10,20,40)")
     ap.add_argument("--mpc-steps", type=int, default=600, help="steps of the Ipopt NMPC (default 600)")
+    ap.add_argument("--feedback-steps", type=int, default=1500,
+                    help="steps on which mpc-rti's feedback phase is timed alone in C (default 1500)")
     ap.add_argument("--out", help="write the results as JSON")
     args = ap.parse_args()
     cfg = Config()
@@ -145,12 +151,31 @@ def main() -> None:
              "failed": int((~tr["solver_success"]).sum()), "build_s": build}
         _row(results, f"mpc-rti (N={n}), Python", tr.get("step_time_py", tr["step_time"]), h, **q)
         _row(results, f"mpc-rti (N={n}), C", tr.get("step_time_c"), h, **q)
+        _row(results, f"mpc-rti (N={n}), C, feedback alone", tr.get("step_time_feedback"), h, **q)
         if ctl.so is not None:
-            mem0 = np.asarray(ctl.init(eta0, ctl.d_in(tr["d"], 0))).ravel()
-            rows = [[tr["eta"][t], ctl.d_in(tr["d"], t)] for t in range(1, prof.steps)]
-            tc = codegen.time_in_c(ctl.step, [eta0, ctl.d_in(tr["d"], 0), mem0], rows, carry=[(1, 2)],
-                                   libs=ctl.libs)
-            _row(results, f"mpc-rti (N={n}), C, no Python", tc, h, **q)
+            seq = sequence_estimates(tr["d"], c)  # the causal controller's input (ocp.grid_predictor)
+            d_ins = [ctl.d_in(seq, t) for t in range(prof.steps)]
+            mem0 = np.asarray(ctl.init(eta0, d_ins[0])).ravel()
+            whole = codegen.time_in_c(ctl.step, [eta0, d_ins[0], mem0],
+                                      [[tr["eta"][t], d_ins[t]] for t in range(1, prof.steps)], carry=[(1, 2)],
+                                      libs=ctl.libs)
+            _row(results, f"mpc-rti (N={n}), C, no Python", whole, h, **q)
+            # the feedback phase alone on the memories the whole step carried (first --feedback-steps steps)
+            k = min(args.feedback_steps, prof.steps)
+            cf = codegen.CFunction(ctl.step, ctl.so)
+            cf.inputs[2][:] = mem0
+            mems = np.zeros((k, mem0.size))
+            for t in range(k):
+                mems[t] = cf.inputs[2]
+                cf.inputs[0][:], cf.inputs[1][:] = tr["eta"][t], d_ins[t]
+                cf()
+                cf.swap(2, 1)
+            fb = codegen.time_in_c(ctl.feedback, [tr["eta"][0], d_ins[0], mems[0]],
+                                   [[tr["eta"][t], d_ins[t], mems[t]] for t in range(1, k)], libs=ctl.libs)
+            _row(results, f"mpc-rti (N={n}), C, no Python, feedback (latency)", fb, h, **q)
+            if fb is not None and whole is not None:
+                _row(results, f"mpc-rti (N={n}), C, no Python, preparation (step - feedback)",
+                     np.maximum(whole[:k] - fb, 0.0), h, **q)
 
     ref_key = f"mpc-rti (N={horizons[0]}), C"
     ref = results.get(ref_key, {}).get("t_median")

@@ -156,7 +156,7 @@ def _classical_short(ev: Evidence) -> bool:
 def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Profile) -> Evidence:
     """The :class:`Evidence` of a run; ``trajs`` are the test profile's trajectories by controller."""
     check = bound_check(records)
-    ev = Evidence(cfg, profile, records, realtime=_realtime(records), gap=gap_closed(records),
+    ev = Evidence(cfg, profile, records, realtime=_realtime(records, cfg), gap=gap_closed(records),
                   bounds=check if check["n"] else None, never_worse=never_worse.summary(records) or None)
     base, rpb = trajs.get(registry.reference().name), trajs.get(paper_controller())
     f1, f2 = profile.faults[0], profile.faults[1]
@@ -184,9 +184,22 @@ def gather(records: list[dict[str, Any]], trajs: Trajs, cfg: Config, profile: Pr
     return ev
 
 
-def _realtime(records: list[dict[str, Any]]) -> dict[str, Any] | None:
+def _sanity(records: list[dict[str, Any]], name: str, cfg: Config) -> dict[str, Any]:
+    """Where ``name`` is not sane in this run: failed runs, online-solve failures (fallback steps), and
+    scenarios where its v_dc min is below the lower of the reference's and the band's lower edge."""
+    base = {r["scenario"]: r["metrics"] for r in records
+            if r["controller"] == registry.reference().name and "metrics" in r}
+    runs = [r for r in records if r["controller"] == name]
+    low = [r["scenario"] for r in runs if "metrics" in r and r["scenario"] in base
+           and r["metrics"]["v_dc_min"] < min(base[r["scenario"]]["v_dc_min"], cfg.drive.v_min) - 1e-6]
+    return {"runs": len(runs), "failed": [r["scenario"] for r in runs if "error" in r],
+            "fallback_steps": int(sum(r["metrics"].get("solver_failures", 0) for r in runs if "metrics" in r)),
+            "below_base_or_band": low}
+
+
+def _realtime(records: list[dict[str, Any]], cfg: Config) -> dict[str, Any] | None:
     """The :func:`realtime_nmpc`'s per-step time and quality and rPB's v_dc min on :data:`REALTIME_SCENARIO`,
-    or None.
+    and its sanity over every scenario of the run (:func:`_sanity`), or None.
 
     The NMPC's times are those of its generated-C path where it has one (else its Python path).
     """
@@ -199,18 +212,24 @@ def _realtime(records: list[dict[str, Any]]) -> dict[str, Any] | None:
     key = "step_time_c" if "step_time_c_p95" in nmpc else "step_time"
     if f"{key}_p95" not in nmpc:
         return None
+    sane = _sanity(records, name, cfg)
     return {"controller": name, "p95": nmpc[f"{key}_p95"], "median": nmpc[f"{key}_median"], "v_dc_min": nmpc["v_dc_min"],
             "time_above_i_max": nmpc["time_above_i_max"], "rpb_v_dc_min": rpb["v_dc_min"],
-            "path": "generated C" if key == "step_time_c" else "Python"}
+            "path": "generated C" if key == "step_time_c" else "Python", "sanity": sane,
+            "sane": not (sane["failed"] or sane["fallback_steps"] or sane["below_base_or_band"])}
 
 
 def _rt_text(ev: Evidence) -> str:
     rt, h = ev.realtime, ev.cfg.drive.h
+    sn = rt["sanity"]
     meets = "meets" if rt["p95"] < h else "does not meet"
     return (f"an NMPC {meets} the {1e6 * h:.0f} us period on this machine: p95 {1e6 * rt['p95']:.0f} us, "
             f"v_dc min {rt['v_dc_min']:.1f} V ({rt['controller']}, {rt['path']}, {REALTIME_SCENARIO}; median "
             f"{1e6 * rt['median']:.0f} us, {1e3 * rt['time_above_i_max']:.1f} ms above i_max; rPB v_dc min "
-            f"{rt['rpb_v_dc_min']:.1f} V)")
+            f"{rt['rpb_v_dc_min']:.1f} V); over the {sn['runs']} scenarios of the run it "
+            + ("stays sane" if rt["sane"] else
+               f"is not sane: {len(sn['failed'])} failed or diverged runs, {sn['fallback_steps']} fallback steps, "
+               f"{len(sn['below_base_or_band'])} scenarios with v_dc min below the base's and the band's edge"))
 
 
 @dataclass(frozen=True)
@@ -299,8 +318,9 @@ CLAIMS: tuple[ClaimDef, ...] = (
              and ev.onset_mg[2] < ev.onset_mg[3]),
     ClaimDef("MPC is computationally impractical for this drive (the paper's argument for rPB; here: no NMPC "
              "has a p95 per-step time below h on the first fault of the test profile while keeping v_dc min at "
-             "least as high as rPB)", ("realtime",), _rt_text,
-             lambda ev: not (ev.realtime["p95"] < ev.cfg.drive.h
+             "least as high as rPB and staying sane on every scenario of the run: no failed or diverged run, no "
+             "fallback step, v_dc min never below the lower of the base's and the band's edge)", ("realtime",), _rt_text,
+             lambda ev: not (ev.realtime["p95"] < ev.cfg.drive.h and ev.realtime["sane"]
                              and ev.realtime["v_dc_min"] >= ev.realtime["rpb_v_dc_min"])),
     # not a claim of the paper: the question a drive engineer asks first (issue 15)
     ClaimDef("a fault-tuned PI cascade (with load-power feedforward) closes less of the gap between the base "

@@ -1,8 +1,9 @@
 """Generated C for CasADi functions: compile once, cache by hash, call from Python or time in C.
 
 :func:`compile_function` writes the C code of a CasADi ``Function`` with
-``casadi.CodeGenerator``, compiles it with ``gcc -O3 -march=native`` into a
-shared library and caches it under ``ocp.steady_state.cache_dir()/codegen/``
+``casadi.CodeGenerator``, compiles it with ``gcc -O3`` (no machine-specific
+flags, no fused multiply-add contraction: the same trajectories on any x86-64
+machine) into a shared library and caches it under ``ocp.steady_state.cache_dir()/codegen/``
 (private to the user), keyed by a hash of the generated code (which holds every
 constant, e.g. the weights of a network), the code of this module, the compiler
 flags, the libraries and the machine. The SHA-256 of each library is recorded
@@ -48,8 +49,9 @@ from .stored import code_digest, file_digest, note, private_folder, read_record,
 
 __all__ = ["CFLAGS", "compiler", "compile_function", "external", "CFunction", "time_in_c"]
 
-#: flags of every compilation (the library is built for the machine it runs on)
-CFLAGS = ("-O3", "-march=native", "-fPIC")
+#: flags of every compilation: no -march=native and no FMA contraction, so that a result computed in
+#: generated C is the same bit for bit on every machine of the architecture (issue 20)
+CFLAGS = ("-O3", "-ffp-contract=off", "-fPIC")
 
 
 @lru_cache(maxsize=1)

@@ -11,9 +11,10 @@ from .params import Config
 
 __all__ = ["longest_run", "trajectory_metrics", "step_time_summary", "STEP_TIME_KEYS"]
 
-#: per-step computation-time series a trajectory may carry: the path it ran on, the generated C
-#: and the CasADi (Python) path, each summarised by :func:`step_time_summary` under its own name
-STEP_TIME_KEYS = ("step_time", "step_time_c", "step_time_py")
+#: per-step computation-time series a trajectory may carry: the path it ran on, the generated C,
+#: the CasADi (Python) path and (mpc-rti) the feedback phase alone, each summarised by
+#: :func:`step_time_summary` under its own name
+STEP_TIME_KEYS = ("step_time", "step_time_c", "step_time_py", "step_time_feedback")
 
 
 def longest_run(mask: np.ndarray) -> int:

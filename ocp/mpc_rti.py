@@ -393,6 +393,9 @@ class RtiController:
 
     Attributes
     ----------
+    feedback : ``rti_feedback(eta[10], d_in, mem) -> u[2]``: the feedback phase alone (what lies between the
+        measurement and ``u``: the QP with the new initial state), for timing the latency
+    feedback_so : the compiled ``feedback`` (None where ``so`` is)
     step : ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok[2])`` (``ok = [QP accepted, its largest
         constraint violation]``, for hpipm also its largest multiplier); ``d_in`` is the measured
         sequence estimate ``[tau_l, v+ (2), v- (2)]`` of :mod:`ocp.grid_predictor` (5) (causal) or
@@ -411,6 +414,8 @@ class RtiController:
     mem_size: int
     so: Any
     libs: tuple[str, ...]
+    feedback: ca.Function
+    feedback_so: Any
 
     def d_in(self, d: np.ndarray, t: int) -> np.ndarray:
         """The ``d_in`` of step ``t`` from the disturbance ``d`` (T + N + 1, 3) (oracle) or the sequence
@@ -468,10 +473,13 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     z_init, u_init = cold(z0)
     init_fn = ca.Function("rti_init", [eta, d_in], [form.prepare(z_init[:, :n + 1], u_init, D[:, :n])],
                           ["eta", "d_in"], ["mem"])
+    # the same graph with u alone as output: CasADi keeps only what u depends on (no preparation)
+    fb_fn = ca.Function("rti_feedback", [eta, d_in, mem], [u_out], ["eta", "d_in", "mem"], ["u"])
     libs = _LIBS.get(cfg.rti.qp_solver, ())
-    so = codegen.compile_function(step_fn, libs) \
-        if cfg.rti.codegen and cfg.rti.qp_solver not in NO_CODEGEN else None
-    return RtiController(cfg, n, oracle, step_fn, init_fn, form.size, so, libs)
+    compiled = cfg.rti.codegen and cfg.rti.qp_solver not in NO_CODEGEN
+    so = codegen.compile_function(step_fn, libs) if compiled else None
+    fb_so = codegen.compile_function(fb_fn, libs) if so is not None else None
+    return RtiController(cfg, n, oracle, step_fn, init_fn, form.size, so, libs, fb_fn, fb_so)
 
 
 def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,
@@ -492,9 +500,11 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     -------
     The trajectory dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,) s (the path
     used), ``solver_success`` (T,) bool (False: QP failed, ``u = 0`` applied), ``c_path`` (bool, 0-d)
-    and, on the C path, ``step_time_c`` (the same as ``step_time``) and ``step_time_py`` (K,) s of the
+    and, on the C path, ``step_time_c`` (the same as ``step_time``), ``step_time_py`` (K,) s of the
     Python path on the first ``rti.python_steps`` steps (the same inputs, replayed after the loop;
-    checked to give the same ``u`` to 1e-9).
+    checked to give the same ``u`` to 1e-9) and, with ``rti.timing_replays``, ``step_time_feedback`` (T,) s:
+    the feedback phase alone (measurement in, ``u`` out) in C on the recorded inputs (the preparation
+    is the rest of ``step_time``).
     """
     from .closed_loop import closed_loop_function
 
@@ -561,6 +571,9 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
         for _ in range(cfg.rti.timing_replays):
             np.minimum(step_time, _c_replay(cf, eta, d_ctl, ctl, mems, u), out=step_time)
         out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ctl, mems[:n_py], u))
+        if ctl.feedback_so is not None and cfg.rti.timing_replays:
+            out["step_time_feedback"] = _c_replay(codegen.CFunction(ctl.feedback, ctl.feedback_so), eta, d_ctl, ctl,
+                                                  mems, u)
     return out
 
 

@@ -33,7 +33,8 @@ def holding() -> Evidence:
         spectrum_rpb={**_PEAKS, "i_b_peak_550": 5.0, "i_b_peak_650": 6.0},
         onset_mg=(P.m_max, 0.6, 0.5, 0.55),
         realtime={"controller": "mpc-rti", "p95": 2.6e-4, "median": 1.2e-4, "v_dc_min": 4948.0, "time_above_i_max": 0.002,
-                  "rpb_v_dc_min": 4851.0, "path": "generated C"},
+                  "rpb_v_dc_min": 4851.0, "path": "generated C", "sane": True,
+                  "sanity": {"runs": 168, "failed": [], "fallback_steps": 0, "below_base_or_band": []}},
         gap={"scenario": "test", "paper": "rpb", "cost": {"pi-tuned": 0.5, "rpb": 0.9}, "v_dc_min": {"pi-tuned": 0.3, "rpb": 0.6}},
         bounds={"n": 118, "resolved": ["test_first"], "beaten": [], "failed": []},
         never_worse={"rpb": {"n": 167, "worse_on": [], "worst": {"v_dc_min": Worst(-1.0, "test", 4708.0, False)}}},
@@ -82,6 +83,18 @@ def _set(ev: Evidence, field: str, key: str | int, value: float | dict) -> Evide
     new = tuple(value if i == key else v for i, v in enumerate(old)) if isinstance(old, tuple) \
         else {**old, key: value}
     return dataclasses.replace(ev, **{field: new})
+
+
+def test_an_nmpc_within_the_period_counts_as_practical_only_when_sane_everywhere() -> None:
+    """p95 below h and v_dc min above rPB's on test_first, but a fallback elsewhere: still impractical."""
+    k = _claim("computationally impractical")
+    fast = _set(holding(), "realtime", "p95", 0.9 * P.h)
+    assert check(fast)[k].verdict == "does not hold"
+    insane = _set(fast, "realtime", "sane", False)
+    insane = _set(insane, "realtime", "sanity", {"runs": 168, "failed": ["partial_load_0.30_1.00"],
+                                                 "fallback_steps": 833, "below_base_or_band": ["symmetric_0.80"]})
+    c = check(insane)[k]
+    assert c.verdict == "holds" and "833 fallback steps" in c.measured and "1 failed" in c.measured
 
 
 def test_every_claim_holds_on_the_holding_evidence_and_has_a_flip() -> None:

@@ -55,6 +55,23 @@ def test_timing_replays_leave_the_run_alone_and_only_lower_the_step_times(cfg, e
     assert np.all(mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")["step_time"] == 1e-9)
 
 
+@needs_cc
+def test_the_feedback_phase_alone_gives_the_same_u_in_less_time(cfg, eta0):
+    """``step_time_feedback``: the latency (the QP at the new measurement, no preparation), replayed in C on the
+    loop's inputs (each replay must give the loop's u bit for bit, else the run raises): below the whole step."""
+    tr = mpc_rti_rollout(cfg, phase_drop(300, 100, 250, 0.8), eta0, oracle=False, path="c")
+    fb, whole = tr["step_time_feedback"], tr["step_time_c"]
+    assert fb.shape == whole.shape and np.all(fb > 0)
+    assert np.median(fb) < 0.8 * np.median(whole)
+
+
+def test_generated_c_has_no_machine_specific_flags():
+    """Reported results come from generated C: no -march/-mtune/-mcpu, no FMA contraction (the same u on any
+    machine of the architecture)."""
+    assert not any(f.startswith(("-march", "-mtune", "-mcpu", "-mnative")) for f in codegen.CFLAGS)
+    assert "-ffp-contract=off" in codegen.CFLAGS
+
+
 def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
     d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])  # the sequence estimate of a balanced grid
