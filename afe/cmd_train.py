@@ -25,6 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="processes that share each mini-batch (torch.distributed, gloo), each with train.threads "
                         "threads (default 1; at most 4 per CPU); under torchrun leave it at 1 (README: training on "
                         "several machines)")
+    p.add_argument("--device", default="cpu", metavar="DEVICE",
+                   help="'cpu' (default) or 'cuda': batches, model and Adam state on the GPU, the simulated step "
+                        "compiled and captured as CUDA graphs; set a larger train.batch there (up to the 300 "
+                        "training faults) to fill the device")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_common(p, out_default="results/train")
     p.set_defaults(func=run)
@@ -63,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if epochs is not None and not args.resume:
         cfg = cfg.replace(train=dataclasses.replace(cfg.train, epochs=epochs))
     res = train(cfg, out, resume=args.resume, epochs=epochs, init=args.init, progress=not args.no_progress,
-                nproc=args.nproc)
+                nproc=args.nproc, device=args.device)
     summary = {"best": str(res.best_path), "last": str(res.last_path), "epochs": res.epochs,
                "best_epoch": res.best_epoch, "best_val": res.best_val, "train_seconds": res.seconds}
     if args.json:

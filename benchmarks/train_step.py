@@ -21,6 +21,17 @@ torch's default on these 2-core machines, which the thread choice
 (paid once per training run). Run:
 ``.venv/bin/python benchmarks/train_step.py [--unroll K] [--json]``.
 
+``--device cuda`` times the device path instead (``afe train --device cuda``): the
+step compiled and captured as CUDA graphs (:func:`rpb.imc.captured`), batch
+and model on the GPU, the fast path only, at ``--batch`` (up to the 300
+training faults: larger mini-batches fill the device).
+
+``--sweep-weights`` measures that the loss weights are inputs of the compiled
+step, not constants of its graph: one compiled step, reweighted
+(:meth:`rpb.imc.Step.reweighted`) to three barrier weights ``loss.alpha_v``,
+each run forward and backward; it prints the graphs dynamo compiled and the
+seconds of each weight's first call.
+
 ``--nproc N`` measures data-parallel training instead (``afe train --nproc N``,
 :mod:`rpb.distributed`): the time of one Adam step's forward, backward and
 gradient all-reduce on the mini-batch of ``--batch`` samples
@@ -189,6 +200,68 @@ def _batch_for(speedup: float, fixed: float, per_sample: float, n: int) -> float
     return fixed * (speedup - 1) / (per_sample * (1 - speedup / n))
 
 
+def _sweep_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
+    """One compiled step, three barrier weights: the graphs compiled and each weight's first-call seconds."""
+    import dataclasses
+
+    from torch._dynamo.utils import counters
+
+    torch.set_num_threads(1)
+    model = RpbModel(cfg, seed=0).to(TRAIN_DTYPE)
+    full = make_batch(cfg, fault_set(cfg, "train")[:args.batch], operating_point(cfg)).to(TRAIN_DTYPE)
+    warm = 3 * unroll
+    short = Batch(full.d[:warm], full.d_nom[:warm], full.sigma[:warm], full.eta0)
+    step = make_step(cfg, compile=True, dtype=TRAIN_DTYPE, unroll=unroll)
+    rows = []
+    for alpha_v in (1e4, 3e4, 1e5):
+        weighted = step.reweighted(cfg.replace(loss=dataclasses.replace(cfg.loss, alpha_v=alpha_v)))
+        t0 = time.perf_counter()
+        loss = rollout(model, short, weighted, unroll).loss
+        loss.backward()
+        rows.append({"alpha_v": alpha_v, "first_call_s": time.perf_counter() - t0, "loss": float(loss),
+                     "graphs_compiled": int(counters["stats"]["unique_graphs"])})
+    summary = {"sweep": rows, "unroll": unroll, "batch": args.batch, "dtype": str(TRAIN_DTYPE)}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return
+    print(f"one compiled step reweighted to three barrier weights (batch {args.batch}, {warm} steps, {TRAIN_DTYPE}):")
+    for r in rows:
+        print(f"  alpha_v = {r['alpha_v']:8.0e}: first call {r['first_call_s']:7.1f} s, loss {r['loss']:.6g}, "
+              f"graphs compiled so far {r['graphs_compiled']}")
+
+
+def _device_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
+    """The fast path on ``args.device`` (captured as CUDA graphs there): us per simulated step, forward and backward."""
+    from rpb.train import device_of
+
+    device = device_of(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    model = RpbModel(cfg, seed=0).to(dtype=TRAIN_DTYPE, device=device)
+    full = make_batch(cfg, fault_set(cfg, "train")[:args.batch], operating_point(cfg)).to(TRAIN_DTYPE, device)
+    batch = Batch(full.d[:args.horizon], full.d_nom[:args.horizon], full.sigma[:args.horizon], full.eta0)
+    step = make_step(cfg, dtype=TRAIN_DTYPE, unroll=unroll, device=device, graphs=True)
+
+    def once() -> None:
+        rollout(model, batch, step, unroll).loss.backward()
+        sync()
+
+    t0 = time.perf_counter()
+    for _ in range(3):  # warm-up, then the graphs are recorded, then replayed
+        once()
+    compile_s = time.perf_counter() - t0
+    per_step = [t / args.horizon for t in _timed(once, args.repeats)]
+    med = statistics.median(per_step)
+    summary = {"device": str(device), "batch": args.batch, "horizon": args.horizon, "unroll": unroll,
+               "us_per_step": med * 1e6, "sample_steps_per_s": args.batch / med, "compile_and_record_s": compile_s,
+               "rounds_us_per_step": [t * 1e6 for t in per_step], "dtype": str(TRAIN_DTYPE)}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return
+    print(f"{device}: batch {args.batch}, horizon {args.horizon}, unroll {unroll}, {TRAIN_DTYPE}, forward + backward, "
+          f"step captured as CUDA graphs; compile and record {compile_s:.1f} s (once per run)")
+    print(f"  {med * 1e6:9.1f} us/step  {args.batch / med:12.0f} sample-steps/s (median of {args.repeats})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--batch", type=int, default=300)
@@ -198,10 +271,19 @@ def main() -> None:
     ap.add_argument("--unroll", type=int, help="closed-loop steps per compiled call (default train.unroll)")
     ap.add_argument("--nproc", type=int, default=1,
                     help="> 1: time data-parallel Adam steps of N processes against one (see above)")
+    ap.add_argument("--device", default="cpu", help="'cuda': time the device path (see above)")
+    ap.add_argument("--sweep-weights", action="store_true",
+                    help="one compiled step, three barrier weights: graphs compiled (see above)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cfg = Config()
     unroll = args.unroll or cfg.train.unroll
+    if args.sweep_weights:
+        _sweep_main(args, cfg, unroll)
+        return
+    if args.device != "cpu":
+        _device_main(args, cfg, unroll)
+        return
     if args.nproc > 1:
         _nproc_main(args, cfg, unroll)
         return

@@ -6,7 +6,9 @@ model mismatch (C or L off in the plant, not in the controllers' model), and
 the fault families a drive meets (issue 16): single-phase faults on phase A
 and B, faults starting at other angles of the grid period, faults at partial
 load (starting in that load's steady state) and held-out draws of the robust
-set (every kind, angle and load; :func:`ocp.scenarios.fault_set`).
+set (every kind, angle and load; :func:`ocp.scenarios.fault_set`), and a healthy
+grid (no fault; voltage and frequency off nominal, harmonics, R and L off the model's)
+where a plug-in must stay silent (issue 22).
 A selection is written ``FAMILY`` or ``FAMILY:I-J`` / ``FAMILY:I,J,...``
 (indices within the family, e.g. ``heldout:0-9``).
 """
@@ -40,8 +42,18 @@ PARTIAL_LOADS = (0.3, 0.5, 0.7, 1.0)
 PARTIAL_DEPTHS = (0.5, 1.0)
 #: draws of the robust held-out set in the robust family
 N_ROBUST = 20
+#: the healthy family (no fault): grid voltage, per unit of the model's V_g
+HEALTHY_VOLTAGES = (0.90, 0.95, 1.05, 1.10)
+#: grid frequency, per unit of the model's f_grid
+HEALTHY_FREQUENCIES = (0.995, 1.005)
+#: 5th and 7th harmonic of the grid voltage, per unit of the fundamental
+HEALTHY_HARMONICS = ((5, 0.03), (7, 0.02))
+#: grid resistance and inductance of the plant off the model's
+HEALTHY_MISMATCH = (("R", 0.5), ("R", 1.5), ("L", 0.8), ("L", 1.2))
+#: all of it at once: a weak grid a little low and fast, with harmonics
+HEALTHY_COMBINED = (("V_g", 0.95), ("f_grid", 1.005), ("R", 1.5), ("L", 1.2))
 FAMILIES = ("test", "test_first", "heldout", "symmetric", "two_phase", "load", "mismatch", "phase_a", "phase_b",
-            "angle", "partial_load", "robust")
+            "angle", "partial_load", "robust", "healthy")
 
 
 @dataclass(frozen=True)
@@ -80,6 +92,7 @@ class Scenario:
         if self.profile.load is not None:
             parts.append(f"load {self.profile.load:.2f} tau_max")
         parts += [f"load {ls.fraction:.2f} tau_max steps [{ls.start}, {ls.end})" for ls in self.profile.loads]
+        parts += [f"harmonic {k} {a:g} per unit" for k, a in self.profile.harmonics]
         parts += [f"plant {k} x{fac:g}" for k, fac in self.plant]
         return f"{self.profile.steps} steps; " + "; ".join(parts)
 
@@ -125,7 +138,24 @@ def family(cfg: Config, name: str) -> list[Scenario]:
                 for ld in PARTIAL_LOADS for d in PARTIAL_DEPTHS]
     if name == "robust":
         return [Scenario(p.name, name, p) for p in fault_set(cfg, "robust_heldout")[:N_ROBUST]]
+    if name == "healthy":
+        return _healthy(s.horizon)
     raise ConfigError(f"unknown scenario family {name!r}; valid: {', '.join(FAMILIES)}")
+
+
+def _healthy(steps: int) -> list[Scenario]:
+    """No fault, nominal load: a grid off its nominal voltage or frequency, with harmonics, or a plant whose R
+    or L differ from the model's (what a drive meets in normal operation, where a plug-in must stay silent)."""
+    def healthy(name: str, plant: tuple[tuple[str, float], ...], harmonics: tuple[tuple[int, float], ...] = ()
+                ) -> Scenario:
+        return Scenario(name, "healthy", Profile(steps, name=name, harmonics=harmonics), plant)
+
+    out = [healthy(f"healthy_v{v:.2f}", (("V_g", v),)) for v in HEALTHY_VOLTAGES]
+    out += [healthy(f"healthy_f{f:.3f}", (("f_grid", f),)) for f in HEALTHY_FREQUENCIES]
+    out.append(healthy("healthy_h5h7", (), HEALTHY_HARMONICS))
+    out += [healthy(f"healthy_{k}{(f - 1) * 100:+.0f}", ((k, f),)) for k, f in HEALTHY_MISMATCH]
+    out.append(healthy("healthy_combined", HEALTHY_COMBINED, HEALTHY_HARMONICS))
+    return out
 
 
 def _indices(spec: str, n: int) -> list[int]:

@@ -12,7 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["rotate", "rotation", "rotate_currents"]
+__all__ = ["rotate", "rotation", "rotate_currents", "sequences"]
 
 
 def _cos_sin(angle: Any) -> tuple[Any, Any]:
@@ -46,3 +46,23 @@ def rotate_currents(eta: np.ndarray | ca.SX | ca.MX, angle: float) -> np.ndarray
     out = np.array(eta, dtype=float, copy=True)
     out[..., 2], out[..., 3] = rotate(eta[..., 2], eta[..., 3], angle)
     return out
+
+
+def sequences(v: np.ndarray, delayed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positive and negative sequence of a grid voltage by delayed-signal cancellation.
+
+    With ``delayed`` the voltage a quarter grid period earlier, ``v+ = (v + J delayed) / 2`` and
+    ``v- = (v - J delayed) / 2`` (``J`` the rotation by +90 degrees): exact while the voltage's
+    shape held for that quarter period. A 5th (negative-sequence) or 7th (positive-sequence)
+    harmonic lands in ``v-`` in full.
+
+    Parameters
+    ----------
+    v, delayed : (..., 2) alpha-beta, V
+
+    Returns
+    -------
+    (v+, v-), each (..., 2) V
+    """
+    j_delayed = np.stack([-delayed[..., 1], delayed[..., 0]], axis=-1)
+    return 0.5 * (v + j_delayed), 0.5 * (v - j_delayed)

@@ -318,10 +318,27 @@ class RenParams(_Section):
     inputs: str = _f("alphabeta", "str", "frame of the controller's vector inputs and output: 'alphabeta' (the "
                      "paper's raw signals) or 'dq' (the nominal grid's rotating frame: rotation-equivariant, "
                      "u rotated back; rpb.imc)")
+    window: str = _f("paper", "str", "the fault window sigma (rpb.window): 'paper' (open where | |v_g| - V_g | > "
+                     "scenarios.sigma_eps, held to the next zero crossing; the REN's inputs are gated) or "
+                     "'tolerant' (open on a departure from normal grid operation, see window_band, window_neg, "
+                     "window_jump, window_hold; the offset u itself is gated, exactly 0 while it is shut)")
+    window_band: float = _f(0.12, "pos", "'tolerant': the window opens where the positive sequence of v_g leaves "
+                            "1 +- window_band, per unit of V_g (grid codes allow +-10 % in normal operation)")
+    window_neg: float = _f(0.08, "pos", "'tolerant': ... or where the negative sequence of v_g (with the 5th and "
+                           "7th harmonics, which the quarter-period estimate puts there) exceeds this, per unit "
+                           "of V_g (a single-phase fault of depth Delta gives Delta/3)")
+    window_jump: float = _f(0.1, "pos", "'tolerant': ... or where the positive sequence changed by more than this "
+                            "within a quarter grid period, per unit of V_g")
+    window_hold: int = _f(80, "posint", "'tolerant': steps the window stays open after the last step that opened "
+                          "it (hysteresis: no chatter; longer than the quarter period of the sequence estimate)")
 
     def _check(self) -> None:
         if self.inputs not in ("alphabeta", "dq"):
             raise ConfigError(f"rpb.inputs = {self.inputs!r} is invalid: must be 'alphabeta' or 'dq'")
+        if self.window not in ("paper", "tolerant"):
+            raise ConfigError(f"rpb.window = {self.window!r} is invalid: must be 'paper' or 'tolerant'")
+        if self.window_band >= 1.0:
+            raise ConfigError(f"rpb.window_band = {self.window_band!r} is invalid: must be < 1 (per unit of V_g)")
 
 
 @dataclass(frozen=True)

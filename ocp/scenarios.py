@@ -71,7 +71,10 @@ class Profile:
 
     ``load`` is the load torque outside the load steps, per unit of
     ``tau_max`` (None: the drive's nominal ``load_fraction``); the profile
-    starts in that load's steady state.
+    starts in that load's steady state. ``harmonics`` holds ``(order,
+    amplitude)`` pairs: a harmonic of that order in every phase of the grid
+    voltage over the whole horizon, amplitude per unit of the fundamental
+    (order 5 is a negative sequence, 7 a positive one in alpha-beta).
     """
 
     steps: int
@@ -80,8 +83,16 @@ class Profile:
     name: str = "profile"
     extra: dict = field(default_factory=dict, compare=False, hash=False)
     load: float | None = None
+    harmonics: tuple[tuple[int, float], ...] = ()
 
     def __post_init__(self) -> None:
+        for order, amp in self.harmonics:
+            if isinstance(order, bool) or not isinstance(order, int) or order < 2:
+                raise ConfigError(f"profile {self.name!r}: harmonic order {order!r} is invalid: must be an "
+                                  f"integer >= 2")
+            if not 0.0 <= amp <= 0.5:  # NaN fails too
+                raise ConfigError(f"profile {self.name!r}: harmonic {order} amplitude {amp!r} is invalid: must be "
+                                  f"in [0, 0.5] (per unit of the fundamental)")
         if self.steps < 1:
             raise ConfigError(f"profile {self.name!r}: steps = {self.steps} is invalid: must be >= 1")
         # the range of drive.load_fraction; whether a steady state exists at it is operating_point's to say
@@ -117,17 +128,21 @@ class Profile:
 
 
 def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False) -> np.ndarray:
-    """(T, 2) grid voltage alpha-beta, V; ``nominal=True`` ignores the faults."""
+    """(T, 2) grid voltage alpha-beta, V, at ``p.V_g`` and ``p.f_grid``; ``nominal=True`` ignores the faults and
+    the harmonics (the grid the model expects)."""
     t = np.arange(profile.steps) * p.h
     theta = p.w_grid * t
     amp = math.sqrt(2.0 / 3.0) * p.V_g
     scale = np.ones((profile.steps, 3))
+    shifts = np.array([0.0, -2 * math.pi / 3, 2 * math.pi / 3])
+    wave = np.cos(theta[:, None] + shifts)
     if not nominal:
         for f in profile.faults:
             for ph in FAULT_KINDS[f.kind]:
                 scale[f.start:f.end, ph] *= 1.0 - f.depth
-    abc = amp * np.stack([np.cos(theta), np.cos(theta - 2 * math.pi / 3), np.cos(theta + 2 * math.pi / 3)], -1)
-    return clarke(abc * scale)
+        for order, a in profile.harmonics:
+            wave = wave + a * np.cos(order * (theta[:, None] + shifts))
+    return clarke(amp * wave * scale)
 
 
 def load_torque(profile: Profile, p: DriveParams) -> np.ndarray:

@@ -30,12 +30,16 @@ from ocp.params import Config, ConfigError, config_hash
 
 from .imc import N_MLP_IN, N_REN_IN, RpbModel
 
-__all__ = ["FORMAT", "MODEL_SECTIONS", "DTYPES", "STATE_INFO", "Checkpoint", "dims", "save", "load", "load_model",
-           "load_controller", "check_training_state", "differences"]
+__all__ = ["FORMAT", "MODEL_SECTIONS", "WINDOW_KEYS", "DTYPES", "STATE_INFO", "Checkpoint", "dims", "save", "load",
+           "load_model", "load_controller", "check_training_state", "differences"]
 
 FORMAT = "afe-rpb-checkpoint/1"
 #: the sections a trained controller depends on
 MODEL_SECTIONS = ("drive", "controller", "loss", "rpb")
+#: the keys of the fault window: not part of the model's weights, so a fine-tuning run may start from a
+#: checkpoint trained with another window (``afe train --init``)
+WINDOW_KEYS = ("rpb.window", "rpb.window_band", "rpb.window_neg", "rpb.window_jump", "rpb.window_hold",
+               "rpb.hold_max")
 #: the dtypes allowed per group of tensors: weights and Adam moments are floating point (the model is
 #: trained in float32 and evaluated in float64); the shuffling generator's state is bytes
 DTYPES = {"model": (torch.float32, torch.float64), "optim": (torch.float32, torch.float64), "rng": (torch.uint8,)}
@@ -72,8 +76,9 @@ def save(path: str | Path, cfg: Config, model: RpbModel, info: dict[str, Any] | 
     ``info`` holds JSON-serialisable training facts (epoch, best validation loss, ...).
     """
     path = Path(path)
-    tensors = {f"model.{k}": v.detach().contiguous() for k, v in model.state_dict().items()}
-    tensors.update({k: v.detach().contiguous() for k, v in (extra or {}).items()})
+    # on the CPU (a model trained on a GPU is stored like any other; the values are the same)
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors.update({k: v.detach().cpu().contiguous() for k, v in (extra or {}).items()})
     sections = {k: v for k, v in cfg.to_dict().items() if k in MODEL_SECTIONS}
     meta = {
         "format": FORMAT,
@@ -112,8 +117,10 @@ def _diff(stored: dict[str, Any], current: dict[str, Any]) -> list[str]:
     return out
 
 
-def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS) -> Checkpoint:
-    """Read and validate a checkpoint against ``cfg`` (format, dimensions, the config ``sections``)."""
+def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS,
+         ignore: tuple[str, ...] = ()) -> Checkpoint:
+    """Read and validate a checkpoint against ``cfg`` (format, dimensions, the config ``sections``, apart
+    from the ``ignore`` keys, written ``section.key``)."""
     path = Path(path)
     tensors, meta = _read(path)
     if meta.get("format") != FORMAT:
@@ -142,6 +149,10 @@ def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIO
     current = {k: v for k, v in cfg.to_dict().items() if k in sections}
     defaults = Config().to_dict()
     stored = {k: {**defaults.get(k, {}), **v} for k, v in stored_cfg.items() if k in sections}
+    for name in ignore:
+        sec, _, key = name.partition(".")
+        for table in (stored, current):
+            table.get(sec, {}).pop(key, None)
     if stored != current:
         diffs = _diff(stored, current)
         raise ConfigError(f"checkpoint {path} was trained for another configuration: " + "; ".join(diffs))
@@ -150,9 +161,11 @@ def load(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIO
     return Checkpoint(path, tensors, decoded)
 
 
-def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS) -> RpbModel:
-    """The trained :class:`RpbModel` of a checkpoint (float64), validated against the ``sections`` of ``cfg``."""
-    ckpt = load(path, cfg, sections)
+def load_model(path: str | Path, cfg: Config, sections: tuple[str, ...] = MODEL_SECTIONS,
+               ignore: tuple[str, ...] = ()) -> RpbModel:
+    """The trained :class:`RpbModel` of a checkpoint (float64), validated against the ``sections`` of ``cfg``
+    (apart from the ``ignore`` keys)."""
+    ckpt = load(path, cfg, sections, ignore)
     model = RpbModel(cfg, seed=0)
     state = ckpt.group("model")
     expected = model.state_dict()

@@ -88,6 +88,8 @@ def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: 
         z = ca.mtimes(ca.DM(_np(W)), z) + ca.DM(_np(bias))
         z = ca.tanh(z) if k == len(layers) - 1 else 1.0 / (1.0 + ca.exp(-z))
     u = y * z
+    if cfg.rpb.window == "tolerant":
+        u = sig * u  # exactly 0 while the window is shut (rpb.imc)
     if dq:
         u = ca.vertcat(c * u[0] - s * u[1], s * u[0] + c * u[1])
     return u, x_next

@@ -17,7 +17,12 @@ prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
   nominal disturbance and the fault that ``p_hat`` reconstructs, plus
   ``tau_l`` (the other component of d), ``v_dc`` and ``i_g``.
 - ``u_t = M_2 * M_inf`` elementwise, the offset added to the base modulation
-  before the saturation (the ``u`` input of :mod:`ocp.closed_loop`).
+  before the saturation (the ``u`` input of :mod:`ocp.closed_loop`). With
+  ``rpb.window = 'tolerant'`` (:func:`tolerant_window`) ``u_t = sigma_t M_2 M_inf``:
+  the paper gates only the REN's measured inputs, so any residual ``p_hat``
+  that the internal model does not explain (a plant off the model, a healthy
+  grid off nominal) reaches ``u`` through the REN while the window is shut;
+  gated, the offset is exactly 0 there.
 
 With ``rpb.inputs = 'dq'`` every vector input (``i_g``, ``v_g`` and the current
 components of ``p_hat``) is expressed in the nominal grid's rotating frame (the
@@ -45,8 +50,9 @@ from torch import Tensor, nn
 
 from ocp.backends import NUMPY, TORCH
 from ocp.closed_loop import simulate, torch_rows
+from ocp.frames import rotation, sequences
 from ocp.loss import stage_loss, stage_terms
-from ocp.params import Config, ControllerParams
+from ocp.params import Config, ConfigError, ControllerParams, LossParams
 from ocp.per_unit import E_F, state_scale
 from ocp.pi_cascade import norm2
 from ocp.scenarios import Profile, disturbance
@@ -55,8 +61,9 @@ from ocp.steady_state import initial_state
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "RpbModel", "Batch", "compares_to_base", "base_reference",
-           "make_batch", "make_step", "n_terms",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "paper_window", "sequence_estimate",
+           "tolerant_window", "RpbModel", "Batch", "compares_to_base", "base_reference",
+           "make_batch", "WEIGHTS", "loss_weights", "Step", "make_step", "captured", "n_terms",
            "Rollout", "rollout"]
 
 N_REN_IN = 15
@@ -92,12 +99,8 @@ def input_scale(cfg: Config, names: tuple[str, ...]) -> np.ndarray:
 
 
 def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """The rPB window ``sigma`` of the spec, causal, per sample.
-
-    ``sigma_t = 1`` where ``| |v_g,t| - V_g | > sigma_eps``; after that
-    condition clears, ``sigma`` stays 1 until the next zero crossing of
-    ``v_g_beta`` (a sign change between t-1 and t; sigma is 0 at that step)
-    and at most ``rpb.hold_max`` steps. ``sigma_t`` depends on ``v_g`` up to t.
+    """The rPB window ``sigma``, causal, per sample: :func:`paper_window` or :func:`tolerant_window`
+    (``rpb.window``).
 
     Parameters
     ----------
@@ -106,6 +109,19 @@ def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
     Returns
     -------
     (..., T) float array of 0/1
+    """
+    return tolerant_window(v_g, cfg) if cfg.rpb.window == "tolerant" else paper_window(v_g, cfg)
+
+
+def paper_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
+    """The window of the spec (the paper's).
+
+    ``sigma_t = 1`` where ``| |v_g,t| - V_g | > sigma_eps``; after that
+    condition clears, ``sigma`` stays 1 until the next zero crossing of
+    ``v_g_beta`` (a sign change between t-1 and t; sigma is 0 at that step)
+    and at most ``rpb.hold_max`` steps. ``sigma_t`` depends on ``v_g`` up to t.
+    Any departure from the preset's ``V_g`` opens it, a healthy grid a few per
+    cent off nominal included.
     """
     v_g = np.asarray(v_g, dtype=float)
     raw = np.abs(np.hypot(v_g[..., 0], v_g[..., 1]) - cfg.drive.V_g) > cfg.scenarios.sigma_eps
@@ -120,6 +136,62 @@ def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
         sigma[..., t] = now
         prev = now
     return sigma.astype(float)
+
+
+def sequence_estimate(v_g: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """Causal positive- and negative-sequence magnitudes of the measured grid voltage, per unit of ``V_g``.
+
+    Delayed-signal cancellation over a quarter of the model's grid period
+    (:func:`ocp.frames.sequences`). Before a quarter period of measurements
+    exists, the delayed sample is the present one rotated back by a quarter
+    period (a balanced history: all of ``v_g`` positive sequence).
+
+    Parameters
+    ----------
+    v_g : (..., T, 2) V
+
+    Returns
+    -------
+    (pos, neg), each (..., T)
+    """
+    v_g = np.asarray(v_g, dtype=float)
+    p = cfg.drive
+    q = max(1, int(round(p.steps_per_period / 4)))
+    back = rotation(-p.w_grid * p.h * q)
+    delayed = np.concatenate([v_g[..., :q, :] @ back.T, v_g[..., :-q, :]], axis=-2)[..., :v_g.shape[-2], :]
+    pos, neg = sequences(v_g, delayed)
+    return np.hypot(pos[..., 0], pos[..., 1]) / p.V_g, np.hypot(neg[..., 0], neg[..., 1]) / p.V_g
+
+
+def tolerant_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
+    """A window that tolerates normal grid operation.
+
+    A step is faulted where the positive sequence of ``v_g``
+    (:func:`sequence_estimate`) leaves ``1 +- rpb.window_band``, where the
+    negative sequence exceeds ``rpb.window_neg``, or where the positive
+    sequence changed by more than ``rpb.window_jump`` since a quarter period
+    before (all per unit of ``V_g``). ``sigma_t = 1`` from a faulted step to
+    ``rpb.window_hold`` steps after the last one; it depends on ``v_g`` up to t.
+    A healthy grid some per cent off its nominal voltage or frequency, or with
+    a few per cent of 5th and 7th harmonic, keeps it shut.
+
+    Parameters
+    ----------
+    v_g : (..., T, 2) V
+
+    Returns
+    -------
+    (..., T) float array of 0/1
+    """
+    r = cfg.rpb
+    pos, neg = sequence_estimate(v_g, cfg)
+    q = max(1, int(round(cfg.drive.steps_per_period / 4)))
+    jump = np.zeros_like(pos)
+    jump[..., q:] = np.abs(pos[..., q:] - pos[..., :-q])
+    raw = (np.abs(pos - 1.0) > r.window_band) | (neg > r.window_neg) | (jump > r.window_jump)
+    steps = np.arange(raw.shape[-1])
+    last = np.maximum.accumulate(np.where(raw, steps, -(r.window_hold + 1)), axis=-1)
+    return (steps - last <= r.window_hold).astype(float)
 
 
 class RpbModel(nn.Module):
@@ -155,9 +227,13 @@ class Batch:
     eta0: Tensor
     reference: Tensor | None = None
 
-    def to(self, dtype: torch.dtype) -> "Batch":
-        ref = None if self.reference is None else self.reference.to(dtype)
-        return Batch(self.d.to(dtype), self.d_nom.to(dtype), self.sigma.to(dtype), self.eta0.to(dtype), ref)
+    def to(self, dtype: torch.dtype, device: torch.device | str | None = None) -> "Batch":
+        """The batch in ``dtype`` (on ``device``, default where it is)."""
+        def move(a: Tensor) -> Tensor:
+            return a.to(dtype=dtype, device=device)
+
+        ref = None if self.reference is None else move(self.reference)
+        return Batch(move(self.d), move(self.d_nom), move(self.sigma), move(self.eta0), ref)
 
     def select(self, idx: Tensor | slice) -> "Batch":
         """The samples ``idx`` (the last axis)."""
@@ -219,8 +295,46 @@ def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray | None = N
 
 StepFn = Callable[..., tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]
 
+#: the loss weights a step takes as an input tensor, in order (``loss`` and ``train`` sections)
+WEIGHTS = ("alpha_nom", "alpha_v", "alpha_i", "worse_weight", "never_weight")
 
-def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.float64, unroll: int = 1) -> StepFn:
+
+def loss_weights(cfg: Config, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> Tensor:
+    """(5,) the weights of :data:`WEIGHTS` from ``cfg``: an input of the step, not a constant of its graph."""
+    w, t = cfg.loss, cfg.train
+    return torch.tensor([w.alpha_nom, w.alpha_v, w.alpha_i, t.worse_weight, t.never_weight], dtype=dtype,
+                        device=device)
+
+
+@dataclass(frozen=True)
+class Step:
+    """A (compiled) IMC step and the loss weights it is called with.
+
+    ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers[, ref])`` calls ``fn`` with ``weights``
+    (:func:`loss_weights`) after ``mlp_layers``. The weights are an input of the compiled graph, so
+    :meth:`reweighted` gives the same step for other loss weights without compiling again (a sweep
+    over barrier weights compiles once).
+    """
+
+    fn: StepFn
+    weights: Tensor
+    compares: bool
+
+    def __call__(self, *args: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        return self.fn(*args[:8], self.weights, *args[8:])
+
+    def reweighted(self, cfg: Config) -> "Step":
+        """This step with the loss weights of ``cfg`` (the rest of ``cfg`` must be the step's)."""
+        if compares_to_base(cfg) != self.compares:
+            raise ConfigError("train.worse_weight and train.never_weight decide whether the step compares with "
+                              "the cascade alone: a step built with them "
+                              f"{'nonzero' if self.compares else 'both 0'} cannot take weights with them "
+                              f"{'both 0' if self.compares else 'nonzero'}; build another with make_step")
+        return Step(self.fn, loss_weights(cfg, self.weights.dtype, self.weights.device), self.compares)
+
+
+def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.float64, unroll: int = 1,
+              device: torch.device | str | None = None, graphs: bool = False) -> Step:
     """``unroll`` batched IMC steps for ``cfg``, feature-major (every tensor is ``(features, batch)``).
 
     ``step(eta, hat, x, d, dn, sig, ren_mats, mlp_layers[, ref]) ->
@@ -229,25 +343,32 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
     steps; when training compares with the cascade alone (:func:`compares_to_base`) also ``ref``
     (unroll, 3, B) of :func:`base_reference` and a fourth term, the sum of ``worse_weight * relu(l_t - l_t^base)``
     and the never-worse barrier ``never_weight * (relu((v_low - v_dc) / v_ref)^2 + relu((|i_g| - i_high) / i_max)^2)``
-    with ``v_low``, ``i_high`` the cascade's extremes on that profile.
+    with ``v_low``, ``i_high`` the cascade's extremes on that profile. The loss weights
+    (:data:`WEIGHTS`) are an input of the step (:class:`Step`), not constants of its graph.
 
     With ``compile`` the whole step, the equilibrium layer's forward and
     backward recursions included, is ``torch.compile``-d into fused kernels
     (the per-op overhead of ~200 tiny ops per step dominates otherwise);
     ``unroll`` steps per call share one call's overhead.
     Feature-major rows are contiguous, so the fused loops vectorise over the
-    batch. Same equations either way.
+    batch. Same equations either way. ``device``: where the step's constants
+    live (default the CPU). With ``graphs`` the step is captured as a CUDA
+    graph (:func:`captured`) where ``device`` is a CUDA device, and runs eager
+    elsewhere; it replaces ``compile``.
     """
-    col = {"dtype": dtype}
+    device = torch.device("cpu" if device is None else device)
+    col = {"dtype": dtype, "device": device}
     base = torch.tensor(state_base(cfg), **col)[:, None]
     s_scale = torch.tensor(input_scale(cfg, REN_MEASURED), **col)[:, None]
     m_scale = torch.tensor(input_scale(cfg, MLP_INPUTS), **col)[:, None]
-    dq, V_g = cfg.rpb.inputs == "dq", cfg.drive.V_g
-    worse, never = cfg.train.worse_weight, cfg.train.never_weight
+    dq, V_g, gate = cfg.rpb.inputs == "dq", cfg.drive.V_g, cfg.rpb.window == "tolerant"
     v_ref, i_max = cfg.drive.v_ref, cfg.drive.i_max
+    # the terms unweighted (every weight 1: the same products as the weighted ones), weighted by the input
+    unit = cfg.replace(loss=LossParams(alpha_nom=1.0, alpha_v=1.0, alpha_i=1.0))
 
     def one(eta: Tensor, hat: Tensor, x: Tensor, d_t: Tensor, dn_t: Tensor, sig_t: Tensor,
-            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], ref_t: Tensor | None = None):
+            ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], weights: Tensor,
+            ref_t: Tensor | None = None):
         if dq:
             # cos and sin of the nominal grid's angle (|v_g_nominal| = V_g); the order of REN_MEASURED
             # and MLP_INPUTS with each alpha-beta pair in that frame
@@ -266,6 +387,8 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
             mlp_in = torch.cat([d_t[1:3], eta[1:4], d_t[:1]], dim=0) * m_scale
         x_next, y = ren_step(RenMatrices(*ren_mats), x, ren_in)
         u = y * mlp_forward(list(mlp_layers), mlp_in)
+        if gate:
+            u = u * sig_t  # rpb.window = 'tolerant': exactly 0 while the window is shut
         if dq:
             u = torch.cat([c * u[0:1] - s * u[1:2], s * u[0:1] + c * u[1:2]], dim=0)
         # plant and internal model in one batched call on rows of 2B: same state and u, real vs nominal
@@ -274,19 +397,20 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
                           torch.cat([d_t, dn_t], 1).unbind(0), cfg)
         eta_next, hat_next = torch.stack(rows).chunk(2, dim=1)
         i_norm = norm2(TORCH, eta_next[2], eta_next[3])
-        terms = stage_terms(eta_next[1], i_norm, cfg, TORCH)
+        nom, bv, bi = stage_terms(eta_next[1], i_norm, unit, TORCH)
+        terms = (weights[0] * nom, weights[1] * bv, weights[2] * bi)
         if ref_t is not None:
             below = torch.relu((ref_t[1] - eta_next[1]) / v_ref)
             above = torch.relu((i_norm - ref_t[2]) / i_max)
-            terms = (*terms, worse * torch.relu(terms[0] + terms[1] + terms[2] - ref_t[0])
-                     + never * (below * below + above * above))
+            terms = (*terms, weights[3] * torch.relu(terms[0] + terms[1] + terms[2] - ref_t[0])
+                     + weights[4] * (below * below + above * above))
         return eta_next, hat_next, x_next, u, torch.stack([t.sum() for t in terms])
 
     def step(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
-             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...]):
+             ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], weights: Tensor):
         us, total = [], 0.0
         for k in range(unroll):
-            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers)
+            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, weights)
             us.append(u)
             total = total + terms
         # u is returned to be looked at, not differentiated: detached, the backward gets no zero gradient
@@ -294,16 +418,36 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         return eta, hat, x, torch.stack(us).detach(), total
 
     def step_worse(eta: Tensor, hat: Tensor, x: Tensor, d: Tensor, dn: Tensor, sig: Tensor,
-                   ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], ref: Tensor):
+                   ren_mats: tuple[Tensor, ...], mlp_layers: tuple[tuple[Tensor, Tensor], ...], weights: Tensor,
+                   ref: Tensor):
         us, total = [], 0.0
         for k in range(unroll):
-            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, ref[k])
+            eta, hat, x, u, terms = one(eta, hat, x, d[k], dn[k], sig[k], ren_mats, mlp_layers, weights, ref[k])
             us.append(u)
             total = total + terms
         return eta, hat, x, torch.stack(us).detach(), total
 
-    chosen = step_worse if compares_to_base(cfg) else step
-    return _compiled(chosen) if compile else chosen
+    compares = compares_to_base(cfg)
+    chosen = step_worse if compares else step
+    if graphs:
+        fn = captured(chosen, device)
+    else:
+        fn = _compiled(chosen) if compile else chosen
+    return Step(fn, loss_weights(cfg, dtype, device), compares)
+
+
+def captured(step: StepFn, device: torch.device) -> StepFn:
+    """``step`` captured as a CUDA graph on a CUDA ``device``: ``torch.compile`` with ``mode =
+    'reduce-overhead'`` (fused kernels, replayed from CUDA graphs, so that the launch cost of each call
+    is paid once at capture); ``step`` itself, eager, on any other device (what a CPU test of the device
+    path runs).
+
+    The caller marks the start of each rollout with :func:`torch.compiler.cudagraph_mark_step_begin`
+    (:func:`rollout` does), so that a replay may reuse the buffers of the previous rollout's graphs.
+    """
+    if device.type != "cuda":
+        return step
+    return torch.compile(step, mode="reduce-overhead", dynamic=False, fullgraph=True)
 
 
 def n_terms(cfg: Config) -> int:
@@ -354,12 +498,12 @@ class Rollout:
         return self.loss_terms.sum()
 
 
-def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: bool = False,
+def rollout(model: RpbModel, batch: Batch, step: Step, unroll: int = 1, keep: bool = False,
             n_total: int | None = None) -> Rollout:
     """Simulate the closed loop with rPB over the batch (BPTT-ready when grad is enabled).
 
     ``step`` comes from :func:`make_step` with the same ``unroll``, which must
-    divide the horizon. The REN's derived matrices are built once here, not
+    divide the horizon, and holds the loss weights. The REN's derived matrices are built once here, not
     per step. Python's cyclic garbage collector is paused meanwhile: its
     passes over the growing autograd graph doubled the forward time, and the
     graph holds no cycles for it to free. ``n_total`` (default B) is the number
@@ -381,6 +525,8 @@ def rollout(model: RpbModel, batch: Batch, step: StepFn, unroll: int = 1, keep: 
     total = eta.new_zeros(3 if batch.reference is None else 4)
     extra = () if batch.reference is None else (batch.reference,)
     etas, us = [eta], []
+    if step.weights.device.type == "cuda":
+        torch.compiler.cudagraph_mark_step_begin()  # a new rollout: the graphs' buffers of the last may be reused
     gc_was_enabled = gc.isenabled()
     gc.disable()
     try:

@@ -40,7 +40,7 @@ from . import checkpoint
 from .distributed import SINGLE, Group, from_env, spawn
 from .imc import RpbModel, make_batch, make_step, n_terms, rollout
 
-__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "Trainer", "learning_rate", "train"]
+__all__ = ["TRAIN_SECTIONS", "DivergedError", "TrainResult", "Trainer", "device_of", "learning_rate", "train"]
 
 #: sections a training run depends on (a resume must match them; ``train.epochs`` may change)
 TRAIN_SECTIONS = ("drive", "controller", "loss", "scenarios", "rpb", "train")
@@ -67,6 +67,20 @@ class TrainResult:
     best_val: float
     seconds: float
     history: list[dict[str, Any]]
+
+
+def device_of(name: str) -> torch.device:
+    """The torch device ``name`` ('cpu' or 'cuda[:N]'); a ConfigError where torch cannot use it here."""
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise ConfigError(f"device {name!r} is invalid: must be 'cpu' or 'cuda' (or 'cuda:N')") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device {name!r} is invalid: must be 'cpu' or 'cuda' (or 'cuda:N')")
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(f"device {name!r}: torch {torch.__version__} has no CUDA device here "
+                          "(torch.cuda.is_available() is False); train on the CPU (--device cpu)")
+    return device
 
 
 def learning_rate(step: int, total: int, lr: float, lr_min: float) -> float:
@@ -120,23 +134,27 @@ class Trainer:
     """
 
     def __init__(self, cfg: Config, out: Path, *, init: str | Path | None = None, compile: bool = True,
-                 group: Group = SINGLE) -> None:
+                 group: Group = SINGLE, device: str = "cpu", graphs: bool | None = None) -> None:
         tp = cfg.train
         self.cfg, self.init, self.group = cfg, init, group
+        self.device = device_of(device)
+        # the device path: the step captured as a graph (CUDA graphs on a GPU, eager elsewhere)
+        graphs = self.device.type == "cuda" if graphs is None else graphs
         self.last_path, self.best_path = out / "last.safetensors", out / "best.safetensors"
         torch.set_num_threads(tp.threads)
         robust = cfg.scenarios.train_set == "robust"
         heldout = fault_set(cfg, "robust_heldout" if robust else "heldout")
         if tp.n_val > len(heldout):
             raise ConfigError(f"train.n_val = {tp.n_val} is invalid: the held-out set has {len(heldout)} faults")
-        self.train_set = make_batch(cfg, fault_set(cfg, "robust" if robust else "train")).to(TRAIN_DTYPE)
-        self.val_set = make_batch(cfg, heldout[:tp.n_val]).to(TRAIN_DTYPE)
+        self.train_set = make_batch(cfg, fault_set(cfg, "robust" if robust else "train")).to(TRAIN_DTYPE, self.device)
+        self.val_set = make_batch(cfg, heldout[:tp.n_val]).to(TRAIN_DTYPE, self.device)
         self.n = self.train_set.eta0.shape[1]
         self.batch_size = min(tp.batch, self.n)
         self.steps_per_epoch = -(-self.n // self.batch_size)
         self.unroll = tp.unroll if self.train_set.d.shape[0] % tp.unroll == 0 else 1
-        self.step = make_step(cfg, compile=compile, dtype=TRAIN_DTYPE, unroll=self.unroll)
-        self.val_step = make_step(cfg, compile=compile, dtype=TRAIN_DTYPE, unroll=self.unroll)
+        kw = {"compile": compile, "dtype": TRAIN_DTYPE, "unroll": self.unroll, "device": self.device,
+              "graphs": graphs}
+        self.step, self.val_step = make_step(cfg, **kw), make_step(cfg, **kw)
 
     def start(self) -> _State:
         """A new run: the seeded initialisation (or ``init``'s weights), a fresh Adam state."""
@@ -144,8 +162,10 @@ class Trainer:
         model = RpbModel(self.cfg, seed=tp.seed)
         if self.init is not None:
             # the loss may differ (fine-tuning on another loss); the model it acts in may not
-            model.load_state_dict(checkpoint.load_model(self.init, self.cfg, INIT_SECTIONS).state_dict())
-        model = model.to(TRAIN_DTYPE)
+            # the window too (its settings are not weights)
+            model.load_state_dict(checkpoint.load_model(self.init, self.cfg, INIT_SECTIONS,
+                                                        checkpoint.WINDOW_KEYS).state_dict())
+        model = model.to(dtype=TRAIN_DTYPE, device=self.device)
         opt = torch.optim.Adam(model.parameters(), lr=tp.lr)
         return _State(model, opt, torch.Generator().manual_seed(tp.seed + 1), schedule_epochs=tp.epochs)
 
@@ -203,8 +223,8 @@ class Trainer:
 
     def train_epoch(self, state: _State) -> tuple[list[float], float]:
         """One pass over the training set in shuffled mini-batches: mean loss terms and the last lr."""
-        perm = torch.randperm(self.n, generator=state.shuffle)
-        sums = torch.zeros(n_terms(self.cfg), dtype=TRAIN_DTYPE)
+        perm = torch.randperm(self.n, generator=state.shuffle).to(self.device)
+        sums = torch.zeros(n_terms(self.cfg), dtype=TRAIN_DTYPE, device=self.device)
         lr = self.cfg.train.lr
         for j, k in enumerate(range(0, self.n, self.batch_size)):
             lr = self.lr(state, j)
@@ -213,7 +233,7 @@ class Trainer:
 
     def validate(self, state: _State) -> float:
         """The loss on the validation faults (no gradients), a DivergedError when not finite."""
-        idx = torch.arange(self.val_set.eta0.shape[1])
+        idx = torch.arange(self.val_set.eta0.shape[1], device=self.device)
         with torch.no_grad():
             res = rollout(state.model, self.val_set.select(self.group.shard(idx)), self.val_step, self.unroll,
                           n_total=len(idx))
@@ -257,8 +277,8 @@ def _result(trainer_out: Path, n_epochs: int) -> TrainResult:
 
 
 def _run(group: Group, cfg: Config, out: Path, resume: bool, n_epochs: int, init: str | Path | None,
-         compile: bool, progress: bool) -> TrainResult:
-    trainer = Trainer(cfg, out, init=init, compile=compile, group=group)
+         compile: bool, progress: bool, device: str = "cpu") -> TrainResult:
+    trainer = Trainer(cfg, out, init=init, compile=compile, group=group, device=device)
     state = trainer.restore() if resume else trainer.start()
     if state.epoch >= n_epochs:
         raise ConfigError(f"{trainer.last_path} already has {state.epoch} epochs; pass --epochs N with N > "
@@ -282,7 +302,7 @@ def _run(group: Group, cfg: Config, out: Path, resume: bool, n_epochs: int, init
 
 def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | None = None,
           init: str | Path | None = None, compile: bool = True, progress: bool = True,
-          nproc: int = 1) -> TrainResult:
+          nproc: int = 1, device: str = "cpu") -> TrainResult:
     """Train rPB and write ``best.safetensors`` and ``last.safetensors`` under ``out``.
 
     Parameters
@@ -302,6 +322,9 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
         with ``train.threads`` threads; the weights equal the one-process run's to float32 rounding.
         Under ``torchrun`` (``WORLD_SIZE`` > 1 in the environment) the run joins that group instead
         and ``nproc`` must be 1.
+    device : 'cpu' (the default path: the step compiled for the CPU) or 'cuda' (the batches, the model and
+        the Adam state on the GPU, the step compiled and captured as CUDA graphs, :func:`rpb.imc.captured`;
+        one process)
 
     Raises
     ------
@@ -320,7 +343,9 @@ def train(cfg: Config, out: str | Path, *, resume: bool = False, epochs: int | N
     if group.world > 1 and nproc > 1:
         raise ConfigError(f"nproc = {nproc} under torchrun (WORLD_SIZE = {group.world}): torchrun starts the "
                           f"processes (--nproc-per-node); leave --nproc at 1")
+    if device_of(device).type != "cpu" and (nproc > 1 or group.world > 1):
+        raise ConfigError(f"device {device!r} trains in one process: leave --nproc at 1 and do not use torchrun")
     if nproc == 1:
-        return _run(group, cfg, out, resume, n_epochs, init, compile, progress)
+        return _run(group, cfg, out, resume, n_epochs, init, compile, progress, device)
     spawn(_run, nproc, cfg, out, resume, n_epochs, init, compile, progress)
     return _result(out, n_epochs)

@@ -9,7 +9,7 @@ import torch
 from compare.controllers import run_base
 from ocp.backends import NUMPY
 from ocp.closed_loop import STATES, step
-from ocp.params import Config, RenParams
+from ocp.params import Config, ConfigError, RenParams
 from ocp.per_unit import E_F, state_scale
 from ocp.scenarios import Profile, balanced, disturbance, fault_set, phase_drop
 from ocp.scenarios import test_profile as paper_profile
@@ -209,3 +209,41 @@ def test_never_worse_against_own_and_paper_takes_the_stricter_extremes():
     assert low["own"] != pytest.approx(low["paper"], abs=1.0)  # the two cascades do differ here
     np.testing.assert_allclose(ref["own"], [low["own"], high["own"]], rtol=1e-12)
     np.testing.assert_allclose(ref["own+paper"], [max(low.values()), min(high.values())], rtol=1e-12)
+
+
+def test_reweighted_step_is_the_step_built_for_those_weights(active_cfg):
+    """The loss weights are an input of the step: reweighting one step gives, bit for bit, the loss of a step
+    built for the new weights; a step cannot switch the never-worse term on or off."""
+    cfg = active_cfg.replace(train=dataclasses.replace(active_cfg.train, never_weight=3e4))
+    other = cfg.replace(loss=dataclasses.replace(cfg.loss, alpha_v=1e5, alpha_nom=3.0),
+                        train=dataclasses.replace(cfg.train, never_weight=1e5, worse_weight=2.0))
+    batch = make_batch(cfg, [phase_drop(40, 8, 30, 1.0)])
+    model = RpbModel(cfg, seed=0)
+    with torch.no_grad():
+        a = rollout(model, batch, make_step(cfg).reweighted(other)).loss_terms
+        b = rollout(model, batch, make_step(other)).loss_terms
+        c = rollout(model, batch, make_step(cfg)).loss_terms
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    with pytest.raises(ConfigError, match="cannot take weights with them both 0"):
+        make_step(cfg).reweighted(active_cfg)
+
+
+@pytest.mark.slow
+def test_a_sweep_over_barrier_weights_compiles_once():
+    """Three barrier weights through one compiled step: dynamo compiles the forward graph once (a new weight is
+    a new input value, not a new graph)."""
+    from torch._dynamo.utils import counters
+
+    cfg = Config.from_dict({"rpb": {"n_states": 3, "n_neurons": 3}})
+    model = RpbModel(cfg, seed=0).to(torch.float32)
+    batch = make_batch(cfg, [phase_drop(8, 2, 6, 1.0)]).to(torch.float32)
+    step = make_step(cfg, compile=True, dtype=torch.float32, unroll=4)
+    losses, graphs = [], []
+    for k in (1.0, 3.0, 10.0):  # the barrier weights and, to see the change on a short run, the nominal one
+        w = dataclasses.replace(cfg.loss, alpha_nom=k, alpha_v=k * 1e4, alpha_i=k * 1e3)
+        res = rollout(model, batch, step.reweighted(cfg.replace(loss=w)), 4)
+        res.loss.backward()
+        losses.append(float(res.loss_terms[0]))
+        graphs.append(int(counters["stats"]["unique_graphs"]))
+    assert graphs[0] >= 1 and graphs[-1] == graphs[0]
+    assert losses[0] > 0 and losses[2] == pytest.approx(10 * losses[0], rel=1e-5)  # the weights did change

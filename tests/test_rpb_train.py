@@ -182,3 +182,29 @@ def test_two_processes_take_the_one_process_steps_and_resume_without_loss(tiny, 
     assert resumed.history == two.history
     c = load_file(str(tmp_path / "cut" / "last.safetensors"))
     assert all(torch.equal(b[k], c[k]) for k in b)
+
+
+def test_device_is_validated():
+    with pytest.raises(ConfigError, match="device 'tpu' is invalid: must be 'cpu' or 'cuda'"):
+        train_mod.device_of("tpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="device 'cuda': torch .* has no CUDA device here"):
+            train_mod.device_of("cuda")
+
+
+@pytest.mark.slow
+def test_the_device_path_gives_the_cpu_losses_to_float32_rounding(tiny, tmp_path):
+    """The device path of ``afe train --device cuda`` (batches, model and Adam state moved to the device, the
+    step through :func:`rpb.imc.captured`, which runs it eager where there is no CUDA), here on the CPU,
+    against the CPU path as ``afe train`` runs it (the step compiled for the CPU): two epochs, float32."""
+    cpu = train_mod.train(tiny, tmp_path / "cpu", epochs=2, progress=False)
+    trainer = train_mod.Trainer(tiny, tmp_path / "dev", device="cpu", graphs=True)
+    assert trainer.step.fn.__name__ in ("step", "step_worse")  # eager: no CUDA here
+    state = trainer.start()
+    for epoch in range(2):
+        terms, _ = trainer.train_epoch(state)
+        want = cpu.history[epoch]
+        for name, value in zip(train_mod.TERMS, terms):
+            assert value == pytest.approx(want[name], rel=1e-4, abs=1e-12), (epoch, name)
+        assert trainer.validate(state) == pytest.approx(want["val"], rel=1e-4)
+        state.epoch += 1
