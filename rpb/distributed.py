@@ -24,6 +24,7 @@ import os
 import signal
 import socket
 import sys
+import threading
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
@@ -31,6 +32,7 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 from torch import Tensor
+from tqdm import tqdm
 
 from ocp.executor import WorkFailed, die_with_parent
 
@@ -89,9 +91,21 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _stop(signum: int, frame: Any) -> None:
+    raise SystemExit(128 + signum)
+
+
+#: seconds a training process has to stop on SIGTERM before it is killed
+_STOP_GRACE = 5.0
+
+
 def _child(rank: int, world: int, port: int, parent: int, errors: Any, fn: Callable[..., Any], args: tuple,
            kwargs: dict) -> None:
     die_with_parent(parent)  # Ctrl-C is the parent's; no child outlives it, whatever signal ends it
+    signal.signal(signal.SIGTERM, _stop)  # the parent stops it: exit cleanly (its semaphores released)
+    # tqdm's default lock is a multiprocessing semaphore, which a killed process would leave to the resource
+    # tracker's warnings; one process's bar needs a thread lock only
+    tqdm.set_lock(threading.RLock())
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world),
                       LOCAL_RANK=str(rank))
     try:
@@ -101,7 +115,7 @@ def _child(rank: int, world: int, port: int, parent: int, errors: Any, fn: Calla
         finally:
             dist.destroy_process_group()
     except Exception as exc:  # noqa: BLE001 - reported by the parent in one line, not as a traceback here
-        errors.put((rank, type(exc).__module__, type(exc).__name__, str(exc)))
+        errors.send((rank, type(exc).__module__, type(exc).__name__, str(exc)))
         sys.exit(1)
 
 
@@ -115,9 +129,11 @@ def spawn(fn: Callable[..., Any], nproc: int, *args: Any, **kwargs: Any) -> None
     another exception) as :class:`ocp.executor.WorkFailed` in one line naming the process.
     """
     ctx = mp.get_context("spawn")
-    errors = ctx.SimpleQueue()
+    # one pipe per process for its error (a pipe, unlike a queue, holds no semaphore that a killed process
+    # could leave behind)
+    pipes = [ctx.Pipe(duplex=False) for _ in range(nproc)]
     port = _free_port()
-    procs = [ctx.Process(target=_child, args=(rank, nproc, port, os.getpid(), errors, fn, args, kwargs),
+    procs = [ctx.Process(target=_child, args=(rank, nproc, port, os.getpid(), pipes[rank][1], fn, args, kwargs),
                          name=f"afe-train-{rank}") for rank in range(nproc)]
     ours: set[int] = set()  # the ranks this process killed (not the cause of a failure)
     try:
@@ -131,20 +147,26 @@ def spawn(fn: Callable[..., Any], nproc: int, *args: Any, **kwargs: Any) -> None
         for rank, p in enumerate(procs):
             if p.pid is not None and p.exitcode is None:
                 ours.add(rank)
-                p.kill()
+                p.terminate()
+        for rank in ours:
+            procs[rank].join(_STOP_GRACE)
+            if procs[rank].exitcode is None:
+                procs[rank].kill()
         for p in procs:
             if p.pid is not None:
                 p.join()
-    _raise_failure(procs, ours, errors)
+    reported = [recv.recv() for recv, _ in pipes if recv.poll()]
+    for recv, send in pipes:
+        recv.close()
+        send.close()
+    _raise_failure(procs, ours, reported)
 
 
-def _raise_failure(procs: list[Any], ours: set[int], errors: Any) -> None:
+def _raise_failure(procs: list[Any], ours: set[int], reported: list[tuple[int, str, str, str]]) -> None:
     """Raise what ended the group early, if anything: a process killed by a signal (not by us), else a
-    ValueError of a process (again), else another exception or exit code (:class:`WorkFailed`)."""
+    ValueError of a process (``reported``: rank, module, class, message), else another exception or exit
+    code (:class:`WorkFailed`)."""
     n = len(procs)
-    reported = []
-    while not errors.empty():
-        reported.append(errors.get())
     for rank, p in enumerate(procs):
         if rank not in ours and p.exitcode is not None and p.exitcode < 0:
             try:
