@@ -239,3 +239,13 @@ def test_a_retry_completes_the_incomplete_top_level_report(tmp_path, monkeypatch
     # a complete report is kept: the next run writes into its run folder
     assert main(argv) == 0
     assert (out / "report.md").read_text() == report and list((out / "runs").glob("*/report.md"))
+
+
+@pytest.mark.parametrize("gain", ["K_Pw = -1.0", "K_Pv = 0.2", "K_ff = -0.5"])
+def test_a_gain_of_the_wrong_sign_is_one_line_before_any_casadi_call(gain, tmp_path, capfd):
+    path = tmp_path / "neg.toml"
+    path.write_text(f"[controller]\n{gain}\n")
+    assert main(["simulate", "--config", str(path), "--out", str(tmp_path / "o")]) == 2
+    captured = capfd.readouterr()
+    assert captured.out == ""
+    assert captured.err.count("\n") == 1 and f"{path}: controller.{gain.split()[0]} = " in captured.err
