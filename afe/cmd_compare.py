@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
-import json
 import time
 from pathlib import Path
 from typing import Any
