@@ -154,7 +154,7 @@ def main() -> None:
         _row(results, f"mpc-rti (N={n}), C, feedback alone", tr.get("step_time_feedback"), h, **q)
         if ctl.so is not None:
             seq = sequence_estimates(tr["d"], c)  # the causal controller's input (ocp.grid_predictor)
-            d_ins = [ctl.d_in(seq, t) for t in range(prof.steps)]
+            d_ins = [ctl.d_in(tr["d"], seq, t) for t in range(prof.steps)]
             mem0 = np.asarray(ctl.init(eta0, d_ins[0])).ravel()
             whole = codegen.time_in_c(ctl.step, [eta0, d_ins[0], mem0],
                                       [[tr["eta"][t], d_ins[t]] for t in range(1, prof.steps)], carry=[(1, 2)],

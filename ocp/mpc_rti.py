@@ -187,8 +187,54 @@ class _Layout:
         return ca.vertcat(*[ca.vec(ca.densify(parts[name])) for name, _ in self.parts()])
 
 
-def _prepare(cfg: Config, lay: _Layout, Z: ca.MX, U: ca.MX, D: ca.MX) -> dict[str, ca.MX]:
-    """Linearise along the guess ``Z`` (10, N+1), ``U`` (2, N) under ``D`` (3, N) and condense the QP."""
+@lru_cache(maxsize=8)
+def terminal_cost(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The terminal cost ``|L (T z_N - z_eq(tau_l))|^2`` in per-unit states: ``(L (10, 10), z_eq (10,), S (10,))``.
+
+    The v_dc cost-to-go of the cascade alone (``u = 0``) from the last predicted state: with ``A`` the
+    closed loop linearised at its steady state in the grid's dq frame (:func:`ocp.linearize.linearize_dq`,
+    per unit) and ``Q = alpha_nom c' c`` the stage cost of v_dc, ``P = sum_k (A')^k Q A^k`` solves the
+    discrete Lyapunov equation ``A' P A - P + Q = 0`` (``control.dlyap``), ``P = L' L``. ``T`` rotates the
+    grid currents into the frame of the predicted positive sequence; the steady state at the load torque
+    ``tau_l`` (N m) is ``z_eq + S (tau_l - tau_nominal)`` (the linearisation's own; within 2e-3 per unit of
+    the true steady states between 0.3 and 1 tau_max). It prices the slow drift of the cascade's integrators,
+    which the horizon does not see, at what it will cost once ``u`` returns to zero.
+    """
+    import control as ct
+
+    from .linearize import linearize_dq
+
+    lin = linearize_dq(cfg)
+    sc = state_scale(cfg)
+    a_pu = lin.A * sc[None, :] / sc[:, None]
+    c = np.zeros((1, NX))
+    c[0, 1] = sc[1] / cfg.drive.v_ref
+    P = np.asarray(ct.dlyap(a_pu.T, cfg.loss.alpha_nom * c.T @ c))
+    lam, vec = np.linalg.eigh(0.5 * (P + P.T))
+    L = np.sqrt(np.clip(lam, 0.0, None))[:, None] * vec.T
+    S = np.linalg.solve(np.eye(NX) - lin.A, lin.column("tau_l")) / sc
+    return L, lin.z / sc, S
+
+
+def _terminal_rows(cfg: Config, frame: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """``(L T, L z_eq(tau_l))`` of the terminal residual ``L (T z_N - z_eq)``; ``frame = [cos, sin, tau_l]``."""
+    L, z_eq, S = terminal_cost(cfg)
+    c, s_ = frame[0], frame[1]
+    T = ca.MX.eye(NX)
+    T[2, 2], T[2, 3], T[3, 2], T[3, 3] = c, s_, -s_, c
+    return ca.mtimes(ca.DM(L), T), ca.mtimes(ca.DM(L), ca.DM(z_eq) + ca.DM(S) * (frame[2] - cfg.drive.tau_l))
+
+
+def _frame(cfg: Config, s: ca.MX, k: int) -> ca.MX:
+    """``[cos, sin, tau_l]`` of the positive sequence of the estimate ``s`` (5) ``k`` steps later."""
+    tau, a, b = predicted_step(ca.vertcat(s[:3], 0.0, 0.0), k, cfg)
+    norm = ca.fmax(ca.sqrt(a * a + b * b), 1.0)
+    return ca.vertcat(a / norm, b / norm, tau)
+
+
+def _prepare(cfg: Config, lay: _Layout, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> dict[str, ca.MX]:
+    """Linearise along the guess ``Z`` (10, N+1), ``U`` (2, N) under ``D`` (3, N) and condense the QP;
+    ``frame`` (3): the terminal cost's ``[cos, sin]`` of the positive sequence at step N and ``tau_l``."""
     n, p, w, r = lay.n, cfg.drive, cfg.loss, cfg.rti
     sc1 = state_scale(cfg)[1] / p.v_ref  # v (per unit of v_ref) per unit of z[1]
     zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
@@ -224,6 +270,12 @@ def _prepare(cfg: Config, lay: _Layout, Z: ca.MX, U: ca.MX, D: ca.MX) -> dict[st
     # Gauss-Newton Hessian and gradient (the QP minimises 1/2 x'Hx + g'x)
     sq = np.sqrt(w.alpha_nom)
     Ru, Rx, R0 = sq * ca.vertcat(*rv_u), sq * ca.vertcat(*rv_x), sq * (ca.vertcat(*rv_b) - 1.0)
+    if r.terminal_weight > 0:  # z_N = Z_N + Phi_N dz_0 + Gam_N du + c_N
+        lt, target = _terminal_rows(cfg, frame)
+        st = np.sqrt(r.terminal_weight)
+        Ru = ca.vertcat(Ru, st * ca.mtimes(lt, gam))
+        Rx = ca.vertcat(Rx, st * ca.mtimes(lt, phi))
+        R0 = ca.vertcat(R0, st * (ca.mtimes(lt, Z[:, n] + c) - target))
     u_vec = ca.vec(U)
     h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * ca.MX.eye(NU * n))
     h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_i], n)))
@@ -265,8 +317,8 @@ class _Condensed:
         self.cfg, self.lay, self.size = cfg, lay, lay.size
         self.extra = ca.MX(0, 1)
 
-    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> ca.MX:
-        return self.lay.join(_prepare(self.cfg, self.lay, Z, U, D))
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> ca.MX:
+        return self.lay.join(_prepare(self.cfg, self.lay, Z, U, D, frame))
 
     def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
         """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``."""
@@ -355,7 +407,8 @@ class _Sparse:
             k += size
         return out
 
-    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> ca.MX:
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> ca.MX:
+        """The QP data along the guess (``frame``, of the terminal cost, unused: no terminal cost here)."""
         H, g, A, lba, uba = self._qp(Z, U, D)
         return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
 
@@ -417,10 +470,11 @@ class RtiController:
     feedback: ca.Function
     feedback_so: Any
 
-    def d_in(self, d: np.ndarray, t: int) -> np.ndarray:
-        """The ``d_in`` of step ``t`` from the disturbance ``d`` (T + N + 1, 3) (oracle) or the sequence
-        estimates (T, 5) of :func:`ocp.grid_predictor.sequence_estimates` (causal)."""
-        return d[t:t + self.horizon + 1].ravel() if self.oracle else d[t]
+    def d_in(self, d: np.ndarray, seq: np.ndarray, t: int) -> np.ndarray:
+        """The ``d_in`` of step ``t``: the sequence estimate ``seq[t]`` (``seq`` (T, 5) of
+        :func:`ocp.grid_predictor.sequence_estimates`), for the oracle after the true ``d[t..t+N]`` (``d``
+        (T + N + 1, 3))."""
+        return np.concatenate([d[t:t + self.horizon + 1].ravel(), seq[t]]) if self.oracle else seq[t]
 
 
 @lru_cache(maxsize=8)
@@ -437,10 +491,11 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     lay = _Layout(n)
     sc = ca.DM(state_scale(cfg))
     eta = ca.MX.sym("eta", NX)
-    d_in = ca.MX.sym("d_in", 3 * (n + 1) if oracle else N_SEQ)
+    d_in = ca.MX.sym("d_in", 3 * (n + 1) + N_SEQ if oracle else N_SEQ)
+    seq = d_in[-N_SEQ:]  # the sequence estimate: the causal prediction, and the terminal cost's frame
     size = _Sparse(cfg, n).size if cfg.rti.qp_solver in SPARSE else lay.size
     mem = ca.MX.sym("mem", size)
-    D = ca.reshape(d_in, 3, n + 1) if oracle else _predicted(cfg, d_in, n + 1)
+    D = ca.reshape(d_in[:3 * (n + 1)], 3, n + 1) if oracle else _predicted(cfg, seq, n + 1)
     nxt = _next(cfg)
     z0 = eta / sc
 
@@ -467,11 +522,11 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     # short-circuit (the rollout only on a fallback), except around HPIPM, which then crashes
     z_next = ca.if_else(ok, z_warm, z_cold[:, 1:], cfg.rti.qp_solver not in SPARSE)
     u_next = ca.if_else(ok, u_warm, u_cold)
-    mem_next = form.prepare(z_next, u_next, D[:, 1:])
+    mem_next = form.prepare(z_next, u_next, D[:, 1:], _frame(cfg, seq, n + 1))
     step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol, form.extra)], ["eta", "d_in", "mem"],
                           ["u", "mem_next", "ok"])
     z_init, u_init = cold(z0)
-    init_fn = ca.Function("rti_init", [eta, d_in], [form.prepare(z_init[:, :n + 1], u_init, D[:, :n])],
+    init_fn = ca.Function("rti_init", [eta, d_in], [form.prepare(z_init[:, :n + 1], u_init, D[:, :n], _frame(cfg, seq, n))],
                           ["eta", "d_in"], ["mem"])
     # the same graph with u alone as output: CasADi keeps only what u depends on (no preparation)
     fb_fn = ca.Function("rti_feedback", [eta, d_in, mem], [u_out], ["eta", "d_in", "mem"], ["u"])
@@ -518,9 +573,9 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     use_c = ctl.so is not None and path != "python"
     steps = profile.steps
     d_true = disturbance(profile, plant.drive)
-    # causal: the sequence estimates, row t from the measurements of steps 0..t only
-    d_ctl = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) \
-        if oracle else sequence_estimates(d_true, cfg)
+    seq = sequence_estimates(d_true, cfg)  # causal: row t from the measurements of steps 0..t only
+    d_future = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) if oracle else None
+    d_ins = [ctl.d_in(d_future, seq, t) for t in range(steps)]
     f_plant = closed_loop_function(plant)
     plant_so = codegen.compile_function(f_plant) if use_c else None
     if plant_so is not None:  # the plant in C too, so that Python's call overhead does not dominate the run
@@ -535,7 +590,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     u = np.zeros((steps, NU))
     ok = np.zeros(steps, dtype=bool)
     step_time = np.zeros(steps)
-    mem = np.asarray(ctl.init(eta[0], ctl.d_in(d_ctl, 0))).ravel()
+    mem = np.asarray(ctl.init(eta[0], d_ins[0])).ravel()
     n_py = min(cfg.rti.python_steps, steps) if use_c else 0
     # the C step's memory at every step: replayed for the timing, and on the Python path for the first n_py
     mems = np.zeros((steps if use_c else 0, mem.size))
@@ -543,7 +598,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
         cf = codegen.CFunction(ctl.step, ctl.so)
         cf.inputs[2][:] = mem
     for t in range(steps):
-        d_in = ctl.d_in(d_ctl, t)
+        d_in = d_ins[t]
         if use_c:
             mems[t] = cf.inputs[2]
             t0 = time.perf_counter()
@@ -569,21 +624,21 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
            "c_path": np.array(use_c)}
     if use_c:
         for _ in range(cfg.rti.timing_replays):
-            np.minimum(step_time, _c_replay(cf, eta, d_ctl, ctl, mems, u), out=step_time)
-        out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ctl, mems[:n_py], u))
+            np.minimum(step_time, _c_replay(cf, eta, d_ins, mems, u), out=step_time)
+        out.update(step_time_c=step_time, step_time_py=_python_replay(ctl, eta, d_ins, mems[:n_py], u))
         if ctl.feedback_so is not None and cfg.rti.timing_replays:
-            out["step_time_feedback"] = _c_replay(codegen.CFunction(ctl.feedback, ctl.feedback_so), eta, d_ctl, ctl,
+            out["step_time_feedback"] = _c_replay(codegen.CFunction(ctl.feedback, ctl.feedback_so), eta, d_ins,
                                                   mems, u)
     return out
 
 
-def _c_replay(cf: codegen.CFunction, eta: np.ndarray, d_ctl: np.ndarray, ctl: RtiController,
-              mems: np.ndarray, u: np.ndarray) -> np.ndarray:
+def _c_replay(cf: codegen.CFunction, eta: np.ndarray, d_ins: list[np.ndarray], mems: np.ndarray,
+              u: np.ndarray) -> np.ndarray:
     """(T,) seconds of each C step run again on its recorded state, disturbance input and memory; raises
     if a step's ``u`` is not the loop's bit for bit."""
     out = np.zeros(len(mems))
     for t, mem in enumerate(mems):
-        d_in = ctl.d_in(d_ctl, t)
+        d_in = d_ins[t]
         cf.inputs[2][:] = mem
         t0 = time.perf_counter()
         cf.inputs[0][:] = eta[t]
@@ -595,7 +650,7 @@ def _c_replay(cf: codegen.CFunction, eta: np.ndarray, d_ctl: np.ndarray, ctl: Rt
     return out
 
 
-def _python_replay(ctl: RtiController, eta: np.ndarray, d_ctl: np.ndarray, mems: np.ndarray,
+def _python_replay(ctl: RtiController, eta: np.ndarray, d_ins: list[np.ndarray], mems: np.ndarray,
                    u: np.ndarray) -> np.ndarray:
     """Seconds per step of the Python path on the inputs of the C path's first ``len(mems)`` steps.
 
@@ -606,7 +661,7 @@ def _python_replay(ctl: RtiController, eta: np.ndarray, d_ctl: np.ndarray, mems:
     out = np.zeros(len(mems))
     for t, mem in enumerate(mems):
         t0 = time.perf_counter()
-        u_py, _, _ = ctl.step(eta[t], ctl.d_in(d_ctl, t), mem)
+        u_py, _, _ = ctl.step(eta[t], d_ins[t], mem)
         out[t] = time.perf_counter() - t0
         if not np.allclose(np.asarray(u_py).ravel(), u[t], rtol=0.0, atol=1e-9):
             raise RuntimeError(f"mpc-rti: the C and Python paths differ at step {t}: {u[t]} vs "

@@ -136,3 +136,23 @@ def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     assert tr["eta"][:, 1].max() <= cfg.drive.v_max
     assert i_g.max() <= 1.1 * cfg.drive.i_max
     assert np.abs(tr["u"][-300:]).max() <= 0.2  # steady state after the fault: u does not keep rotating
+
+
+def test_the_terminal_cost_is_the_cost_to_go_of_the_linearised_cascade(cfg):
+    """``rti.terminal_weight``: P = L'L solves A'PA - P + Q = 0 (A the dq closed loop per unit, Q the v_dc stage
+    cost); the steady state it measures from follows the load (true steady states within 2e-3 per unit)."""
+    from ocp.linearize import linearize_dq
+    from ocp.mpc_rti import terminal_cost
+    from ocp.per_unit import state_scale
+    from ocp.steady_state import operating_point
+
+    L, z_eq, S = terminal_cost(cfg)
+    sc = state_scale(cfg)
+    a = linearize_dq(cfg).A * sc[None, :] / sc[:, None]
+    q = np.zeros((10, 10))
+    q[1, 1] = cfg.loss.alpha_nom * (sc[1] / cfg.drive.v_ref) ** 2
+    P = L.T @ L
+    assert np.abs(a.T @ P @ a - P + q).max() <= 1e-9 * np.abs(P).max()
+    for load in (0.3, 0.5):
+        z = operating_point(cfg, load) / sc
+        assert np.abs(z_eq + S * (load - cfg.drive.load_fraction) * cfg.drive.tau_max - z).max() <= 2e-3
