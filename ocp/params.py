@@ -415,7 +415,8 @@ class MpcParams(_Section):
 
     _section = "mpc"
     horizon: int = _f(20, "posint", "prediction steps")
-    max_iter: int = _f(20, "posint", "Ipopt iterations per step")
+    max_iter: int = _f(60, "posint", "Ipopt iterations per step (20 left 183 of the 3000 steps of test_first "
+                       "unconverged, 60 leaves 1)")
     u_weight: float = _f(1e-6, "nonneg", "weight of |u|^2 per step (per unit) in the NMPC objective, so that u "
                          "does not drift along the flat directions of the loss")
 
