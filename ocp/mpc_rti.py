@@ -23,6 +23,11 @@ below or above, as :mod:`ocp.nlp`'s two slacks give it, with one QP variable
 fewer per step), plus ``rti.u_weight |u_k|^2``. Its Gauss-Newton Hessian is exact in
 the outputs (the loss is quadratic in ``v`` and the slacks).
 
+Optional terminal cost (``rti.terminal_weight``, default 0; :func:`terminal_cost`): the v_dc
+cost-to-go of the cascade alone from the last predicted state, from a discrete Lyapunov equation
+on the linearised closed loop (measured on the hardest scenarios it made the iteration less robust
+at every weight tried, ``docs/performance.md``).
+
 Constraints, linearised along the guess: ``|m_b + u| <= rti.m_limit m_max`` (the
 saturation stays inactive, as in the closed-loop NLP; the margin absorbs the error of the
 linearised norm), ``|u_j| <= rti.u_max``,
@@ -62,6 +67,9 @@ Prediction of the disturbance: **causal** (``mpc-rti``) is given the positive- a
 negative-sequence estimate of :mod:`ocp.grid_predictor` (from the grid voltage measured up to
 ``t``; the load torque held) and rotates each sequence its own way over the horizon inside the
 step; **oracle** (``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
+
+``rti_feedback`` is the same graph with ``u`` alone as output (the feedback phase: what lies
+between the measurement and ``u``); the rollout times it apart (``step_time_feedback``).
 
 The whole step (feedback, shift, preparation) is one CasADi MX ``Function``
 ``rti_step(eta[10], d_in, mem) -> (u[2], mem_next, ok)``, whose ``mem`` holds
