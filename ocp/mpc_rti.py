@@ -502,7 +502,7 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     d_in = ca.MX.sym("d_in", 3 * (n + 1) + N_SEQ if oracle else N_SEQ)
     seq = d_in[-N_SEQ:]  # the sequence estimate: the causal prediction, and the terminal cost's frame
     size = _Sparse(cfg, n).size if cfg.rti.qp_solver in SPARSE else lay.size
-    mem = ca.MX.sym("mem", size)
+    mem = ca.MX.sym("mem", size + 1)  # the prepared QP, then 1 while the fallback holds
     D = ca.reshape(d_in[:3 * (n + 1)], 3, n + 1) if oracle else _predicted(cfg, seq, n + 1)
     nxt = _next(cfg)
     z0 = eta / sc
@@ -516,9 +516,11 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
 
     # feedback
     form = _Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else _Condensed(cfg, lay)
-    Zb, Ub, du, dz, viol = form.feedback(mem, z0)
+    Zb, Ub, du, dz, viol = form.feedback(mem[:size], z0)
     i_meas = ca.sqrt(eta[2] ** 2 + eta[3] ** 2) / cfg.drive.i_max
-    ok = ca.logic_and(viol <= _FEAS_TOL, i_meas <= cfg.rti.trust_i)  # false for NaN too
+    # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
+    trusted = i_meas <= ca.if_else(mem[size] > 0.5, cfg.rti.trust_release, cfg.rti.trust_i)
+    ok = ca.logic_and(viol <= _FEAS_TOL, trusted)  # false for NaN too
     u_new = Ub + du
     u_out = ca.if_else(ok, u_new[:, 0], ca.DM.zeros(NU))
     z_new = Zb + dz
@@ -530,11 +532,12 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     # short-circuit (the rollout only on a fallback), except around HPIPM, which then crashes
     z_next = ca.if_else(ok, z_warm, z_cold[:, 1:], cfg.rti.qp_solver not in SPARSE)
     u_next = ca.if_else(ok, u_warm, u_cold)
-    mem_next = form.prepare(z_next, u_next, D[:, 1:], _frame(cfg, seq, n + 1))
+    mem_next = ca.vertcat(form.prepare(z_next, u_next, D[:, 1:], _frame(cfg, seq, n + 1)), 1 - trusted)
     step_fn = ca.Function("rti_step", [eta, d_in, mem], [u_out, mem_next, ca.vertcat(ok, viol, form.extra)], ["eta", "d_in", "mem"],
                           ["u", "mem_next", "ok"])
     z_init, u_init = cold(z0)
-    init_fn = ca.Function("rti_init", [eta, d_in], [form.prepare(z_init[:, :n + 1], u_init, D[:, :n], _frame(cfg, seq, n))],
+    init_fn = ca.Function("rti_init", [eta, d_in], [ca.vertcat(form.prepare(z_init[:, :n + 1], u_init, D[:, :n],
+                                                                           _frame(cfg, seq, n)), 0.0)],
                           ["eta", "d_in"], ["mem"])
     # the same graph with u alone as output: CasADi keeps only what u depends on (no preparation)
     fb_fn = ca.Function("rti_feedback", [eta, d_in, mem], [u_out], ["eta", "d_in", "mem"], ["u"])
@@ -542,7 +545,7 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     compiled = cfg.rti.codegen and cfg.rti.qp_solver not in NO_CODEGEN
     so = codegen.compile_function(step_fn, libs) if compiled else None
     fb_so = codegen.compile_function(fb_fn, libs) if so is not None else None
-    return RtiController(cfg, n, oracle, step_fn, init_fn, form.size, so, libs, fb_fn, fb_so)
+    return RtiController(cfg, n, oracle, step_fn, init_fn, form.size + 1, so, libs, fb_fn, fb_so)
 
 
 def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,

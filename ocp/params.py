@@ -468,7 +468,9 @@ class RtiParams(_Section):
     m_limit: float = _f(0.995, "pos", "|m_b + u| limit of the QP, per unit of m_max (linearised)")
     i_penalty: float = _f(100.0, "nonneg", "L1 weight of the |i_g| slack (exact penalty) on top of loss.alpha_i")
     trust_i: float = _f(1.2, "pos", "measured |i_g| above trust_i i_max: fallback to u = 0 (the base controller) "
-                        "and a cold start, until it is back below")
+                        "and a cold start, until it is back below trust_release i_max")
+    trust_release: float = _f(1.2, "pos", "the fallback of trust_i holds until the measured |i_g| is below "
+                              "trust_release i_max (hysteresis; = trust_i: none)")
     u_max: float = _f(10.0, "pos", "bound on |u| components (wide: after a deep fault u cancels the wound-up "
                       "m_b of the cascade, beyond 1)")
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")

@@ -87,6 +87,23 @@ def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     assert float(ok[0]) == 1.0
 
 
+def test_the_fallback_holds_until_the_current_is_below_trust_release(cfg, eta0):
+    """``rti.trust_release`` < ``trust_i``: after a fallback a current between the two keeps u = 0; without the
+    hysteresis (the default, trust_release = trust_i) the same current is trusted."""
+    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])
+    far, mid = eta0.copy(), eta0.copy()
+    far[2] = 1.01 * cfg.rti.trust_i * cfg.drive.i_max
+    mid[2] = 0.5 * (1.0 + cfg.rti.trust_i) * cfg.drive.i_max  # above trust_release = 1, below trust_i
+    held = []
+    for release in (cfg.rti.trust_i, 1.0):
+        ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False, trust_release=release)), False)
+        _, mem, ok = ctl.step(far, d, ctl.init(eta0, d))
+        assert float(ok[0]) == 0.0
+        u, _, ok = ctl.step(mid, d, mem)
+        held.append(float(ok[0]) == 0.0 and np.all(np.asarray(u) == 0.0))
+    assert held == [False, True]
+
+
 @needs_cc
 def test_first_fault_of_the_test_profile(cfg, eta0):
     """The acceptance figures of quality (not of time): v_dc >= 4930 V, |i_g| > i_max at most 14 ms."""
