@@ -60,7 +60,9 @@ controller) and the next guess is the base controller's rollout (cold start).
 The same fallback applies while the measured ``|i_g|`` exceeds ``rti.trust_i i_max``: far
 outside the region where the linearisation of the last step holds, the PI cascade's current
 loop takes over until the current is back (a guard against the divergence of a single
-Gauss-Newton iteration per step on deep, unbalanced faults). ``solver_success`` records each
+Gauss-Newton iteration per step on deep, unbalanced faults); with ``rti.trust_release`` below
+``trust_i`` the fallback holds until the current is below ``trust_release i_max`` (hysteresis, held
+in the last entry of ``mem``). ``solver_success`` records each
 step (False: fallback).
 
 Prediction of the disturbance: **causal** (``mpc-rti``) is given the positive- and
