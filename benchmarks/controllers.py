@@ -44,7 +44,7 @@ from ocp.backends import CASADI
 from ocp.metrics import step_time_summary, trajectory_metrics
 from ocp.mpc import mpc_rollout
 from ocp.grid_predictor import sequence_estimates
-from ocp.mpc_rti import mpc_rti_rollout, rti_controller
+from ocp.mpc_rti import mpc_rti_rollout, program_step_times, rti_controller
 from ocp.params import Config
 from ocp.pi_cascade import pi_cascade
 from ocp.scenarios import disturbance
@@ -156,9 +156,7 @@ def main() -> None:
             seq = sequence_estimates(tr["d"], c)  # the causal controller's input (ocp.grid_predictor)
             d_ins = [ctl.d_in(tr["d"], seq, t) for t in range(prof.steps)]
             mem0 = np.asarray(ctl.init(eta0, d_ins[0])).ravel()
-            whole = codegen.time_in_c(ctl.step, [eta0, d_ins[0], mem0],
-                                      [[tr["eta"][t], d_ins[t]] for t in range(1, prof.steps)], carry=[(1, 2)],
-                                      libs=ctl.libs)
+            whole = program_step_times(ctl, tr["eta"], d_ins, mem0)
             _row(results, f"mpc-rti (N={n}), C, no Python", whole, h, **q)
             # the feedback phase alone on the memories the whole step carried (first --feedback-steps steps)
             k = min(args.feedback_steps, prof.steps)

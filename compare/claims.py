@@ -197,11 +197,18 @@ def _sanity(records: list[dict[str, Any]], name: str, cfg: Config) -> dict[str, 
             "below_base_or_band": low}
 
 
+#: the real-time NMPC's step-time series the claims read, in order of preference: (metric prefix, path)
+_TIMED_PATHS = (("step_time_c_program", "generated C program, no Python"),
+                ("step_time_c", "generated C in the suite, through ctypes"), ("step_time", "Python"))
+
+
 def _realtime(records: list[dict[str, Any]], cfg: Config) -> dict[str, Any] | None:
     """The :func:`realtime_nmpc`'s per-step time and quality and rPB's v_dc min on :data:`REALTIME_SCENARIO`,
     and its sanity over every scenario of the run (:func:`_sanity`), or None.
 
-    The NMPC's times are those of its generated-C path where it has one (else its Python path).
+    The NMPC's times are the first of :data:`_TIMED_PATHS` its record has: the C timing program (the loop in
+    C without Python, timed once per run on this scenario; not the in-suite ctypes timing, which the other
+    worker makes noisy), else the in-suite generated C, else its Python path.
     """
     found = {r["controller"]: r["metrics"] for r in records
              if r.get("scenario") == REALTIME_SCENARIO and "metrics" in r}
@@ -209,13 +216,13 @@ def _realtime(records: list[dict[str, Any]], cfg: Config) -> dict[str, Any] | No
     nmpc, rpb = found.get(name), found.get(paper_controller())
     if nmpc is None or rpb is None:
         return None
-    key = "step_time_c" if "step_time_c_p95" in nmpc else "step_time"
-    if f"{key}_p95" not in nmpc:
+    key = next((k for k, _ in _TIMED_PATHS if f"{k}_p95" in nmpc), None)
+    if key is None:
         return None
     sane = _sanity(records, name, cfg)
     return {"controller": name, "p95": nmpc[f"{key}_p95"], "median": nmpc[f"{key}_median"], "v_dc_min": nmpc["v_dc_min"],
             "time_above_i_max": nmpc["time_above_i_max"], "rpb_v_dc_min": rpb["v_dc_min"],
-            "path": "generated C" if key == "step_time_c" else "Python", "sanity": sane,
+            "path": dict(_TIMED_PATHS)[key], "sanity": sane,
             "sane": not (sane["failed"] or sane["fallback_steps"] or sane["below_base_or_band"])}
 
 

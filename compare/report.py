@@ -138,7 +138,8 @@ def _family_summary(records: list[dict[str, Any]]) -> str:
 #: the computation-time series of a record, by path: (metric prefix, path label); a run with neither
 #: ``step_time_py`` nor ``step_time_c`` ran on the Python path only (its ``step_time``)
 TIME_PATHS = (("step_time_py", "Python (CasADi)"), ("step_time_c", "generated C"),
-              ("step_time_feedback", "generated C, feedback phase alone (latency: measurement in, u out)"))
+              ("step_time_feedback", "generated C, feedback phase alone (latency: measurement in, u out)"),
+              ("step_time_c_program", "generated C program, no Python (whole step)"))
 
 
 def _paths(m: dict[str, float]) -> list[tuple[str, str]]:

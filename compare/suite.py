@@ -38,6 +38,7 @@ from ocp.steady_state import initial_state
 from ocp.stored import CHECKSUM, code_digest, damaged, npz_problem, read_record, save_npz, write_record
 
 from . import controllers as registry
+from .claims import REALTIME_SCENARIO, realtime_nmpc
 from .metrics import scenario_metrics
 from .scenarios import Scenario
 
@@ -272,12 +273,21 @@ def _runner_path(task: Task) -> str | None:
     return c.runner if c is not None else None
 
 
+def _task_options(task: Task, options: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The runner keywords of ``task``: the run's ``options`` of its controller and, for the real-time NMPC
+    (:func:`compare.claims.realtime_nmpc`) on the scenario whose timing the claims judge, ``time_program``:
+    its whole step timed once more in a C program without Python, away from the other worker's noise."""
+    if task.controller == realtime_nmpc() and task.scenario.name == REALTIME_SCENARIO:
+        return {**(options or {}), "time_program": True}
+    return options
+
+
 def _executor_results(cfg: Config, tasks: list[Task], workers: int, scheduler: str | None,
                       options: dict[str, dict[str, Any]], note: Callable[[str], None], worker_timeout: float
                       ) -> Iterator[tuple[dict[str, Any], dict[str, np.ndarray] | None]]:
     """Results of :func:`_guarded_task` in completion order (:func:`ocp.executor.run_tasks`); a task whose
     worker was lost gives a record with ``error``."""
-    args = [(cfg, t, options.get(t.controller), _runner_path(t)) for t in tasks]
+    args = [(cfg, t, _task_options(t, options.get(t.controller)), _runner_path(t)) for t in tasks]
     with closing(run_tasks(_guarded_task, args, workers=workers, scheduler=scheduler, note=note,
                            worker_timeout=worker_timeout)) as results:
         for i, result in results:

@@ -12,9 +12,9 @@ from .params import Config
 __all__ = ["longest_run", "trajectory_metrics", "step_time_summary", "STEP_TIME_KEYS"]
 
 #: per-step computation-time series a trajectory may carry: the path it ran on, the generated C,
-#: the CasADi (Python) path and (mpc-rti) the feedback phase alone, each summarised by
-#: :func:`step_time_summary` under its own name
-STEP_TIME_KEYS = ("step_time", "step_time_c", "step_time_py", "step_time_feedback")
+#: the CasADi (Python) path, (mpc-rti) the feedback phase alone and the whole step in a C program
+#: without Python, each summarised by :func:`step_time_summary` under its own name
+STEP_TIME_KEYS = ("step_time", "step_time_c", "step_time_py", "step_time_feedback", "step_time_c_program")
 
 
 def longest_run(mask: np.ndarray) -> int:

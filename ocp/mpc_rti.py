@@ -85,6 +85,9 @@ the path used (what must fit into the period ``h``); on the C path the first
 ``rti.timing_replays`` more times on its recorded inputs after the loop:
 its time is the least of those timings, since a process that shares the
 machine (the compare suite's other worker) only ever adds time to a step.
+With ``time_program`` the rollout also times the whole step in a generated C program without
+Python (:func:`program_step_times`, ``step_time_c_program``): the figure a real-time engineer reads,
+which the claims judge.
 """
 
 from __future__ import annotations
@@ -107,7 +110,7 @@ from .params import Config
 from .pi_cascade import norm2
 from .scenarios import Profile, disturbance
 
-__all__ = ["RtiController", "rti_controller", "mpc_rti_rollout", "run_mpc_rti", "run_mpc_rti_oracle"]
+__all__ = ["RtiController", "rti_controller", "mpc_rti_rollout", "program_step_times", "run_mpc_rti", "run_mpc_rti_oracle"]
 
 NX, NU, NS = 10, 2, 2
 _K_MRAW = SIGNALS.index("m_norm_raw")
@@ -552,7 +555,7 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
 
 def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool,
                     plant_cfg: Config | None = None, path: str = "auto",
-                    horizon: int | None = None) -> dict[str, np.ndarray]:
+                    horizon: int | None = None, time_program: bool = False) -> dict[str, np.ndarray]:
     """Run the RTI NMPC on ``profile`` from ``eta0`` (10,).
 
     Parameters
@@ -563,6 +566,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     path : ``"c"`` (generated C through ctypes), ``"python"`` (the CasADi Function) or ``"auto"``
         (C when compiled, else Python)
     horizon : overrides ``cfg.rti.horizon``
+    time_program : on the C path, also time the whole step in a C program (:func:`program_step_times`)
 
     Returns
     -------
@@ -572,7 +576,7 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     Python path on the first ``rti.python_steps`` steps (the same inputs, replayed after the loop;
     checked to give the same ``u`` to 1e-9) and, with ``rti.timing_replays``, ``step_time_feedback`` (T,) s:
     the feedback phase alone (measurement in, ``u`` out) in C on the recorded inputs (the preparation
-    is the rest of ``step_time``).
+    is the rest of ``step_time``) and, with ``time_program``, ``step_time_c_program`` (T,) s.
     """
     from .closed_loop import closed_loop_function
 
@@ -642,7 +646,28 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
         if ctl.feedback_so is not None and cfg.rti.timing_replays:
             out["step_time_feedback"] = _c_replay(codegen.CFunction(ctl.feedback, ctl.feedback_so), eta, d_ins,
                                                   mems, u)
+        if time_program:
+            out["step_time_c_program"] = program_step_times(ctl, eta, d_ins, mems[0])
     return out
+
+
+def program_step_times(ctl: RtiController, eta: np.ndarray, d_ins: list[np.ndarray],
+                       mem0: np.ndarray) -> np.ndarray | None:
+    """(T,) seconds of each whole step in a generated C program that runs the loop without Python
+    (:func:`ocp.codegen.time_in_c`): the step's memory carried from call to call, the state and the
+    disturbance input of the closed loop's steps; None without a compiled step.
+
+    Parameters
+    ----------
+    ctl : the controller whose ``step`` ran the loop
+    eta : (T+1, 10) or (T, 10) the loop's states (row t is step t's measurement)
+    d_ins : T disturbance inputs of the step (:meth:`RtiController.d_in`)
+    mem0 : the memory at the first step (``ctl.init``)
+    """
+    if ctl.so is None:
+        return None
+    return codegen.time_in_c(ctl.step, [eta[0], d_ins[0], mem0], [[eta[t], d_ins[t]] for t in range(1, len(d_ins))],
+                             carry=[(1, 2)], libs=ctl.libs)
 
 
 def _c_replay(cf: codegen.CFunction, eta: np.ndarray, d_ins: list[np.ndarray], mems: np.ndarray,
@@ -683,9 +708,10 @@ def _python_replay(ctl: RtiController, eta: np.ndarray, d_ins: list[np.ndarray],
 
 
 def run_mpc_rti(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                path: str = "auto", **_: Any) -> dict[str, np.ndarray]:
+                path: str = "auto", time_program: bool = False, **_: Any) -> dict[str, np.ndarray]:
     """Causal RTI NMPC (grid voltage predicted from its estimated sequences); see :func:`mpc_rti_rollout`."""
-    return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg, path=path)
+    return mpc_rti_rollout(cfg, profile, eta0, oracle=False, plant_cfg=plant_cfg, path=path,
+                           time_program=time_program)
 
 
 def run_mpc_rti_oracle(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,

@@ -119,3 +119,42 @@ def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
     for c, d in zip(claims, CLAIMS):
         assert (c.verdict == "not measured") == (field in d.needs), d.claim
         assert (c.measured == "-") == (field in d.needs)
+
+
+def _timed_records(**nmpc_times: float) -> list[dict]:
+    """Synthetic records of test_first (base, rPB, the real-time NMPC with ``nmpc_times``) and one more
+    scenario where the NMPC is sane."""
+    from compare.claims import REALTIME_SCENARIO, paper_controller, realtime_nmpc
+    from compare.controllers import reference
+
+    ok = {"v_dc_min": 4950.0, "time_above_i_max": 0.0, "solver_failures": 0}
+    return [{"controller": c, "scenario": s, "metrics": {**ok, **(nmpc_times if c == realtime_nmpc() else {})}}
+            for s in (REALTIME_SCENARIO, "symmetric_0.80")
+            for c in (reference().name, paper_controller(), realtime_nmpc())]
+
+
+def test_the_realtime_claim_reads_the_c_timing_program_not_the_suites_timing() -> None:
+    """The suite's ctypes p95 is above h (noise of the other worker), the C program's below: the program's counts."""
+    from compare.claims import _realtime
+
+    suite = {"step_time_c_p95": 1.5 * P.h, "step_time_c_median": 1.2 * P.h}
+    program = {"step_time_c_program_p95": 0.6 * P.h, "step_time_c_program_median": 0.4 * P.h}
+    rt = _realtime(_timed_records(**suite, **program), CFG)
+    assert (rt["p95"], rt["median"]) == (0.6 * P.h, 0.4 * P.h) and "program" in rt["path"] and rt["sane"]
+    k = _claim("computationally impractical")
+    assert check(dataclasses.replace(holding(), realtime=rt))[k].verdict == "does not hold"
+    # without the program's figure (no compiler, older records) the suite's is read and said to be
+    rt = _realtime(_timed_records(**suite), CFG)
+    assert rt["p95"] == 1.5 * P.h and "ctypes" in rt["path"]
+    assert check(dataclasses.replace(holding(), realtime=rt))[k].verdict == "holds"
+
+
+def test_the_suite_asks_for_the_c_program_timing_of_the_realtime_nmpc_on_its_scenario_only() -> None:
+    from compare.claims import REALTIME_SCENARIO, paper_controller, realtime_nmpc
+    from compare.scenarios import family
+    from compare.suite import Task, _task_options
+
+    first, other = family(CFG, REALTIME_SCENARIO)[0], family(CFG, "symmetric")[0]
+    assert _task_options(Task(realtime_nmpc(), first), {"path": "c"}) == {"path": "c", "time_program": True}
+    assert _task_options(Task(realtime_nmpc(), other), {"path": "c"}) == {"path": "c"}
+    assert _task_options(Task(paper_controller(), first), None) is None
