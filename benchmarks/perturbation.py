@@ -6,7 +6,9 @@ Run: ``.venv/bin/python benchmarks/perturbation.py [--controllers a,b] [--scenar
 
 Each run is done twice: from the scenario's initial state ``eta0`` (the plant's steady state at the
 profile's load, as the compare suite starts it) and from ``eta0 * (1 + rel * s)`` with ``s`` a seeded
-random sign per state. Metrics are :func:`compare.metrics.scenario_metrics` against the base controller
+random sign per state; a controller that starts from its own cascade's operating point instead
+(rpb-robust, the pi-* variants) gets the same factors as its runner's ``eta0_scale`` and applies them
+to that point. Metrics are :func:`compare.metrics.scenario_metrics` against the base controller
 run from the same state. Prints per controller the largest change of v_dc min (V), of the time outside
 the band (ms) and of the cost (relative), the runs that flip between finished and failed or diverged,
 and every scenario where v_dc min moved by more than ``--flag-v`` (default 1 V). It doubles the runs of
@@ -37,22 +39,25 @@ DEFAULT_SCENARIOS = "test_first,symmetric,two_phase,partial_load:0-3,robust:0-4"
 KEYS = ("v_dc_min", "time_outside_band", "cost")
 
 
-def run_from(cfg: Config, sc: Scenario, name: str, eta0: np.ndarray) -> dict[str, float] | str:
-    """The metrics of controller ``name`` on ``sc`` from ``eta0`` (10,), or the error of a failed run."""
+def run_from(cfg: Config, sc: Scenario, name: str, eta0: np.ndarray, scale: np.ndarray | None = None
+             ) -> dict[str, float] | str:
+    """The metrics of controller ``name`` on ``sc`` from ``eta0`` (10,) times ``scale`` (10,) per state, or the
+    error of a failed run; a runner that starts from an operating point of its own gets ``scale`` as
+    ``eta0_scale`` (:mod:`compare.controllers`), so that the perturbation reaches it too."""
     plant = sc.plant_cfg(cfg)
+    start, extra = (eta0, {}) if scale is None else (eta0 * scale, {"eta0_scale": scale})
     try:
-        base = registry.run_base(cfg, sc.profile, eta0, plant_cfg=plant)
+        base = registry.run_base(cfg, sc.profile, start, plant_cfg=plant)
         traj = base if name == registry.reference().name else \
-            registry.runner(name)(cfg, sc.profile, eta0, plant_cfg=plant)
+            registry.runner(name)(cfg, sc.profile, start, plant_cfg=plant, **extra)
         return scenario_metrics(traj, plant or cfg, sc.fault, base, sc.settled_after)
     except Exception as exc:  # noqa: BLE001 - a diverged or failed run is a result here
         return f"{type(exc).__name__}: {str(exc)[:200]}"
 
 
-def perturbed(eta0: np.ndarray, rel: float, seed: int = 0) -> np.ndarray:
-    """``eta0 * (1 + rel * s)``, ``s`` a seeded random sign per state."""
-    s = np.random.default_rng(seed).choice([-1.0, 1.0], size=eta0.shape)
-    return eta0 * (1.0 + rel * s)
+def perturbation(rel: float, seed: int = 0) -> np.ndarray:
+    """(10,) factors ``1 + rel * s``, ``s`` a seeded random sign per state."""
+    return 1.0 + rel * np.random.default_rng(seed).choice([-1.0, 1.0], size=10)
 
 
 def compare_runs(a: dict[str, float] | str, b: dict[str, float] | str) -> dict[str, Any]:
@@ -92,7 +97,7 @@ def main() -> None:
     for sc in scenarios:
         eta0 = initial_state(sc.plant_cfg(cfg) or cfg, sc.profile)
         for n in names:
-            row = compare_runs(run_from(cfg, sc, n, eta0), run_from(cfg, sc, n, perturbed(eta0, args.rel)))
+            row = compare_runs(run_from(cfg, sc, n, eta0), run_from(cfg, sc, n, eta0, perturbation(args.rel)))
             results[n].append({"scenario": sc.name, **row})
     print(f"{len(scenarios)} scenarios x {len(names)} controllers x 2 runs in {time.perf_counter() - t0:.0f} s; "
           f"initial state perturbed by {args.rel:g} relative")

@@ -11,7 +11,15 @@ Every runner has the signature
 ``run(cfg, profile, eta0, *, plant_cfg=None, **options) -> dict`` and returns
 the trajectory dict of :func:`ocp.closed_loop.simulate` (``eta`` (T+1, 10),
 ``u`` (T, 2), ``d`` (T, 3), ``signals`` (T, n)) plus, where it has them,
-``step_time`` (T,) seconds of computation per control step. ``cfg`` is the
+``step_time`` (T,) seconds of computation per control step. The runner of the
+causal real-time NMPC (``kind="nmpc"``, ``causal``, ``realtime``) also takes
+``time_program=True``, which adds ``step_time_c_program`` (T,) s: its whole
+step timed in a C program without Python (the suite asks for it on the
+scenario whose timing the claims judge). A runner that starts from an
+operating point of its own instead of ``eta0`` (another cascade's) takes
+``eta0_scale`` (10,): factors applied per state to that point, so that a
+perturbation of the initial state reaches it (``benchmarks/perturbation.py``
+perturbs ``eta0`` by the same factors; other runners ignore the keyword). ``cfg`` is the
 model the controller knows; ``plant_cfg`` (default ``cfg``) is the drive it
 acts on, for model-mismatch studies. Runners are imported only when used.
 """

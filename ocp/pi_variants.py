@@ -91,33 +91,37 @@ def step_times(cfg: Config, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
     return out
 
 
-def run_with(controller: ControllerParams, cfg: Config, profile: Profile, *, plant_cfg: Config | None = None
-             ) -> dict[str, np.ndarray]:
+def run_with(controller: ControllerParams, cfg: Config, profile: Profile, *, plant_cfg: Config | None = None,
+             eta0_scale: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The closed loop of ``controller`` on the plant ``plant_cfg`` (default ``cfg``), from its operating point
-    at the profile's load.
+    at the profile's load (times ``eta0_scale`` (10,) per state, where given: a perturbation check).
 
     Returns the dict of :func:`ocp.closed_loop.simulate` plus ``step_time`` (T,), s.
     """
     plant = (plant_cfg or cfg).replace(controller=controller)
     d = disturbance(profile, plant.drive)
-    traj = simulate(plant, initial_state(plant, profile), d)
+    eta0 = initial_state(plant, profile)
+    traj = simulate(plant, eta0 if eta0_scale is None else eta0 * eta0_scale, d)
     traj["step_time"] = step_times(plant, traj["eta"], d)
     return traj
 
 
 def run_pi_tuned(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                 gains: str | Path | None = None, **_: Any) -> dict[str, np.ndarray]:
-    """``pi-tuned``: the gains of ``gains`` (default :data:`TUNED`); ``eta0`` gives way to their operating point."""
-    return run_with(gains_file(gains or TUNED), cfg, profile, plant_cfg=plant_cfg)
+                 gains: str | Path | None = None, eta0_scale: np.ndarray | None = None, **_: Any) -> dict[str, np.ndarray]:
+    """``pi-tuned``: the gains of ``gains`` (default :data:`TUNED`); ``eta0`` gives way to their operating point
+    (``eta0_scale``: :func:`run_with`)."""
+    return run_with(gains_file(gains or TUNED), cfg, profile, plant_cfg=plant_cfg, eta0_scale=eta0_scale)
 
 
 def run_pi_ff(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-              **_: Any) -> dict[str, np.ndarray]:
-    """``pi-ff``: ``cfg``'s gains with the load-power feedforward in full (``K_ff = 1``)."""
-    return run_with(replace(cfg.controller, K_ff=1.0), cfg, profile, plant_cfg=plant_cfg)
+              eta0_scale: np.ndarray | None = None, **_: Any) -> dict[str, np.ndarray]:
+    """``pi-ff``: ``cfg``'s gains with the load-power feedforward in full (``K_ff = 1``), from its operating point
+    (``eta0`` gives way to it; ``eta0_scale``: :func:`run_with`)."""
+    return run_with(replace(cfg.controller, K_ff=1.0), cfg, profile, plant_cfg=plant_cfg, eta0_scale=eta0_scale)
 
 
 def run_pi_tuned_ff(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                    gains: str | Path | None = None, **_: Any) -> dict[str, np.ndarray]:
-    """``pi-tuned-ff``: the gains and feedforward of ``gains`` (default :data:`TUNED_FF`)."""
-    return run_with(gains_file(gains or TUNED_FF), cfg, profile, plant_cfg=plant_cfg)
+                    gains: str | Path | None = None, eta0_scale: np.ndarray | None = None, **_: Any) -> dict[str, np.ndarray]:
+    """``pi-tuned-ff``: the gains and feedforward of ``gains`` (default :data:`TUNED_FF`), from their operating
+    point (``eta0`` gives way to it; ``eta0_scale``: :func:`run_with`)."""
+    return run_with(gains_file(gains or TUNED_FF), cfg, profile, plant_cfg=plant_cfg, eta0_scale=eta0_scale)

@@ -237,16 +237,19 @@ def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Confi
 
 
 def run_rpb_robust(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                   checkpoint: str | Path | None = None, **_: Any) -> dict[str, np.ndarray]:
+                   checkpoint: str | Path | None = None, eta0_scale: np.ndarray | None = None,
+                   **_: Any) -> dict[str, np.ndarray]:
     """:func:`run_rpb` with the robust controller (:data:`ROBUST`, or ``checkpoint``), in the ``rpb`` and
     ``controller`` configuration it was trained with (:func:`rpb.checkpoint.load_controller`).
 
     On a cascade of its own (gains other than ``cfg``'s) the drive runs that
     cascade, on ``plant_cfg``'s drive, and starts from that cascade's operating
-    point at the profile's load (``eta0`` gives way to it).
+    point at the profile's load (``eta0`` gives way to it), times ``eta0_scale``
+    (10,) per state where given (a perturbation check).
     """
     model, own = load_controller(checkpoint if checkpoint is not None else ROBUST, cfg)
     plant = (plant_cfg or cfg).replace(controller=own.controller)
     if own.controller != cfg.controller:
         eta0 = initial_state(plant, profile)
+        eta0 = eta0 if eta0_scale is None else eta0 * eta0_scale
     return run_rpb(own, profile, eta0, plant_cfg=plant, model=model)

@@ -61,6 +61,18 @@ def test_tuned_runners_use_the_plant_of_the_scenario(cfg, eta0):
     assert not np.array_equal(a["eta"], b["eta"])
 
 
+@pytest.mark.parametrize("name", ["pi-ff", "pi-tuned", "pi-tuned-ff", "rpb-robust"])
+def test_eta0_scale_perturbs_the_operating_point_a_runner_starts_from(cfg, name):
+    """The runners that start from their own cascade's operating point (eta0 gives way) apply ``eta0_scale``
+    to it, so that a perturbation check reaches them."""
+    run = registry.runner(name)
+    scale = 1.0 + 1e-9 * np.where(np.arange(10) % 2, 1.0, -1.0)
+    a, b = run(cfg, FAULT, None), run(cfg, FAULT, None, eta0_scale=scale)
+    assert np.array_equal(b["eta"][0], a["eta"][0] * scale) and not np.array_equal(b["eta"][0], a["eta"][0])
+    change = np.abs(b["eta"] - a["eta"]).max(axis=0)  # a rounding-sized start moves the run a little
+    assert np.all(change <= 1e-6 * np.abs(a["eta"]).max(axis=0) + 1e-6) and change.max() > 0
+
+
 def test_registered_on_every_family():
     for name in ("pi-tuned", "pi-ff", "pi-tuned-ff"):
         c = registry.get(name)
