@@ -576,7 +576,8 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     Python path on the first ``rti.python_steps`` steps (the same inputs, replayed after the loop;
     checked to give the same ``u`` to 1e-9) and, with ``rti.timing_replays``, ``step_time_feedback`` (T,) s:
     the feedback phase alone (measurement in, ``u`` out) in C on the recorded inputs (the preparation
-    is the rest of ``step_time``) and, with ``time_program``, ``step_time_c_program`` (T,) s.
+    is the rest of ``step_time``) and, with ``time_program``, ``step_time_c_program`` (T,) s: per step the
+    least of ``1 + rti.timing_replays`` runs of :func:`program_step_times`.
     """
     from .closed_loop import closed_loop_function
 
@@ -646,8 +647,9 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
         if ctl.feedback_so is not None and cfg.rti.timing_replays:
             out["step_time_feedback"] = _c_replay(codegen.CFunction(ctl.feedback, ctl.feedback_so), eta, d_ins,
                                                   mems, u)
-        if time_program:
-            out["step_time_c_program"] = program_step_times(ctl, eta, d_ins, mems[0])
+        if time_program:  # the least of 1 + timing_replays runs, per step, as for step_time
+            out["step_time_c_program"] = np.min([program_step_times(ctl, eta, d_ins, mems[0])
+                                                 for _ in range(1 + cfg.rti.timing_replays)], axis=0)
     return out
 
 

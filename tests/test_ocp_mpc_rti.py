@@ -65,6 +65,20 @@ def test_the_feedback_phase_alone_gives_the_same_u_in_less_time(cfg, eta0):
     assert np.median(fb) < 0.8 * np.median(whole)
 
 
+@needs_cc
+def test_the_c_program_times_the_whole_step_without_changing_the_run(cfg, eta0):
+    """``time_program``: the whole step timed in a C program without Python on the loop's inputs (memory carried
+    from call to call): the same trajectory bit for bit, one time per step, above the feedback phase alone."""
+    prof = phase_drop(300, 100, 250, 0.8)
+    plain = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")
+    tr = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c", time_program=True)
+    assert "step_time_c_program" not in plain
+    assert np.array_equal(plain["u"], tr["u"]) and np.array_equal(plain["eta"], tr["eta"])
+    prog = tr["step_time_c_program"]
+    assert prog.shape == (prof.steps,) and np.all(prog > 0)
+    assert np.median(tr["step_time_feedback"]) < 0.8 * np.median(prog)
+
+
 def test_generated_c_has_no_machine_specific_flags():
     """Reported results come from generated C: no -march/-mtune/-mcpu, no FMA contraction (the same u on any
     machine of the architecture)."""
