@@ -59,7 +59,7 @@ from typing import Callable
 import torch
 
 from ocp.backends import TORCH
-from ocp.closed_loop import torch_step
+from ocp.closed_loop import I_A, I_B, torch_step
 from ocp.loss import stage_loss
 from ocp.params import Config
 from ocp.pi_cascade import norm2
@@ -103,7 +103,7 @@ def naive_rollout(model: RpbModel, batch: Batch, cfg: Config) -> torch.Tensor:
             z = torch.tanh(z) if k == 2 else torch.sigmoid(z)
         u = y * z
         eta, hat = torch_step(eta, u, d, cfg), torch_step(eta, u, dn, cfg)
-        total = total + stage_loss(eta[:, 1], norm2(TORCH, eta[:, 2], eta[:, 3]), cfg, TORCH).sum()
+        total = total + stage_loss(eta[:, 1], norm2(TORCH, eta[:, I_A], eta[:, I_B]), cfg, TORCH).sum()
     return total / (T * B)
 
 

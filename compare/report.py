@@ -434,7 +434,7 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
     md += [f"### {cap}\n\n![{cap}]({p.relative_to(out).as_posix()})\n" for cap, p in figs]
     md += ["## Scenarios\n", _md_table(["family", "scenarios", "example"], meta.get("scenarios", [])), "",
            "All metrics of every run are in `metrics.csv` and `metrics.json` (times in s, voltages in V, "
-           "currents in A, speed drop in %; the cost is the mean per-step loss of the spec)."]
+           "currents in A, speed drop in %; the cost is the mean per-step loss of docs/model.md)."]
     return "\n".join(md) + "\n"
 
 

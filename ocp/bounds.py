@@ -28,7 +28,7 @@ from typing import Any, Callable, Iterator
 
 import numpy as np
 
-from .closed_loop import SIGNALS, simulate
+from .closed_loop import K_M, simulate
 from .executor import WORKER_TIMEOUT, Lost, run_tasks
 from .metrics import trajectory_metrics
 from .nlp import ClosedLoopNlp, OcpSolution, PlantNlp, build_nlp, exact_cost
@@ -44,8 +44,6 @@ __all__ = ["SOURCES", "BOUND_MARGIN", "bound_key", "fault_windows", "solve_bound
 #: the code a bound depends on (:func:`ocp.stored.module_sources`: this module and what it imports,
 #: :mod:`ocp.nlp` and the model among them): part of the cache key
 SOURCES = "ocp.bounds"
-#: the modulation m_g in the signals of a trajectory
-_K_M = SIGNALS.index("m_a")
 #: configuration sections a bound depends on
 SECTIONS = ("drive", "controller", "loss", "ocp")
 #: a controller is below the bound when its cost is lower than the bound's by more than this (rounding)
@@ -104,7 +102,7 @@ def _guess(nlp: PlantNlp | ClosedLoopNlp, traj: dict[str, np.ndarray], lo: int, 
            ) -> tuple[np.ndarray, np.ndarray]:
     """Initial point of an NLP over steps ``[lo, end)`` from a trajectory (``eta``, ``u``, ``signals``)."""
     if isinstance(nlp, PlantNlp):
-        return traj["signals"][lo:end, _K_M:_K_M + 2], traj["eta"][lo + 1:end + 1]
+        return traj["signals"][lo:end, K_M:K_M + 2], traj["eta"][lo + 1:end + 1]
     return traj["u"][lo:end], traj["eta"][lo + 1:end + 1]
 
 
@@ -374,8 +372,8 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     - ``status`` (Ipopt ``return_status``, or ``"error: ..."``), ``success`` (bool),
       ``iterations``, ``solve_time`` (s, the Ipopt call), ``build_time`` (s, NLP construction,
       paid once per worker and horizon)
-    - ``nlp_objective`` (Ipopt's objective, slacks included), ``nlp_cost`` (spec loss of the NLP
-      state trajectory), ``replay_cost`` (spec loss of the optimal ``u`` on the exact model:
+    - ``nlp_objective`` (Ipopt's objective, slacks included), ``nlp_cost`` (the loss of
+      ``docs/model.md`` of the NLP state trajectory), ``replay_cost`` (that loss of the optimal ``u`` on the exact model:
       *the bound*), ``smoothing_gap = replay_cost - nlp_cost``, ``replay_max_dv_dc`` (V, largest
       difference of the two ``v_dc`` trajectories), ``base_cost``
     - ``metrics`` and ``base_metrics``: :func:`~ocp.metrics.trajectory_metrics` of the replay and

@@ -17,15 +17,18 @@ from .params import ENVELOPE, Config
 from .pi_cascade import norm2, pi_cascade
 from .plant import plant_step
 
-__all__ = ["STATES", "SIGNALS", "I_A", "I_B", "i_g_norm", "m_g_norm", "DivergedError", "check_envelope", "step",
-           "closed_loop_function",
-           "signals_function", "simulate", "torch_step", "torch_rows", "torch_signals"]
+__all__ = ["STATES", "SIGNALS", "I_A", "I_B", "K_TAU", "K_M", "K_MB", "K_MRAW", "i_g_norm", "m_g_norm",
+           "DivergedError", "check_envelope", "step", "closed_loop_function", "signals_function", "simulate",
+           "torch_step", "torch_rows", "torch_signals"]
 
 STATES = ("w", "v_dc", "i_a", "i_b", "xi_w", "i_dc", "xi_d", "xi_q", "e_f", "i_f")
 SIGNALS = ("tau_m", "m_a", "m_b", "mb_a", "mb_b", "m_norm_raw", "i_ref_a", "i_ref_b", "p_ref",
            "v_norm", "i_norm", "p_max")
 #: indices of the grid current ``i_g`` (alpha, beta) in ``eta``
 I_A, I_B = STATES.index("i_a"), STATES.index("i_b")
+#: indices in the signals of the motor torque, of ``m_g`` and ``m_b`` (their alpha component; beta follows)
+#: and of ``|m_b + u|`` before the saturation
+K_TAU, K_M, K_MB, K_MRAW = (SIGNALS.index(k) for k in ("tau_m", "m_a", "mb_a", "m_norm_raw"))
 
 
 def i_g_norm(eta: np.ndarray) -> np.ndarray:
@@ -35,8 +38,7 @@ def i_g_norm(eta: np.ndarray) -> np.ndarray:
 
 def m_g_norm(signals: np.ndarray) -> np.ndarray:
     """``|m_g|`` after the saturation, from signals (..., len(SIGNALS)): shape (...), per unit of v_dc."""
-    k = SIGNALS.index("m_a")
-    return np.hypot(signals[..., k], signals[..., k + 1])
+    return np.hypot(signals[..., K_M], signals[..., K_M + 1])
 
 
 def step(eta: list[Any], u: list[Any], d: list[Any], cfg: Config, ops: Ops) -> tuple[list[Any], list[Any]]:

@@ -19,7 +19,7 @@ loop on the predicted disturbance.
   of the profile the grid continues as the profile's last event leaves it.
 
 The objective adds ``cfg.mpc.u_weight |u_k|^2`` per step (:mod:`ocp.nlp`): the
-spec loss is flat along some directions of ``m`` near rest (the reactive
+loss of ``docs/model.md`` is flat along some directions of ``m`` near rest (the reactive
 current costs nothing while ``|i_g| <= i_max``), and without it the warm-started
 solutions drift along them; with it the MPC returns ``u = 0``, the base
 controller, when nothing is to be gained.
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from .closed_loop import SIGNALS, closed_loop_function, signals_function, simulate
+from .closed_loop import K_M, K_MB, K_TAU, closed_loop_function, signals_function, simulate
 from .grid_predictor import predict, sequence_estimates
 from .nlp import PlantNlp, build_nlp
 from .params import Config
@@ -45,9 +45,6 @@ from .scenarios import Profile, disturbance
 
 __all__ = ["run_mpc", "run_mpc_oracle", "mpc_rollout"]
 
-_K_TAU = SIGNALS.index("tau_m")
-_K_M = SIGNALS.index("m_a")
-_K_MB = SIGNALS.index("mb_a")
 
 
 def _mpc_nlp(cfg: Config) -> PlantNlp:
@@ -102,15 +99,15 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
         pred = simulate(cfg, eta[t], d_hat)  # shaft prediction (independent of u) and the u = 0 guess
         pe = pred["eta"]
         if x_prev is None:
-            x0 = nlp.pack(pred["signals"][:, _K_M:_K_M + 2], pe[1:])
+            x0 = nlp.pack(pred["signals"][:, K_M:K_M + 2], pe[1:])
         else:
             x0 = _shift(x_prev, x_prev.size // n)
-        par = nlp.parameters(eta[t], pe[:-1, 0], pe[:-1, 4], pred["signals"][:, _K_TAU], d_hat)
+        par = nlp.parameters(eta[t], pe[:-1, 0], pe[:-1, 4], pred["signals"][:, K_TAU], d_hat)
         sol, stats, _ = nlp.ipopt.call(x0, par, lam_x, lam_g)
         x = np.asarray(sol["x"]).ravel()
         m0 = x[:2]
         if np.all(np.isfinite(m0)):
-            mb = np.asarray(f_sig(eta[t], np.zeros(2), d_true[t])).ravel()[_K_MB:_K_MB + 2]
+            mb = np.asarray(f_sig(eta[t], np.zeros(2), d_true[t])).ravel()[K_MB:K_MB + 2]
             u[t] = m0 - mb
             x_prev = x
             lam_x = _shift(np.asarray(sol["lam_x"]).ravel(), x.size // n)

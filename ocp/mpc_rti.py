@@ -14,8 +14,8 @@ problem, split into
 
 Model: the closed loop :func:`ocp.closed_loop.step` (plant + PI cascade, the
 exact ``fmin``/``fmax`` clamps) over the rPB offset ``u``, in the per-unit
-states of :func:`ocp.nlp.state_scale`, multiple shooting over ``rti.horizon``
-steps: ``z_{k+1} = F(z_k, u_k, d_k)``. Loss: the spec loss of :mod:`ocp.loss`
+states of :func:`ocp.per_unit.state_scale`, multiple shooting over ``rti.horizon``
+steps: ``z_{k+1} = F(z_k, u_k, d_k)``. Loss: the loss of ``docs/model.md`` (:mod:`ocp.loss`)
 in slack form (``alpha_nom (v-1)^2 + alpha_v s_v^2 + alpha_i s_i^2`` with
 ``1 - band <= v + s_v <= 1 + band``, ``s_v`` free, and ``|i_g| / i_max - s_i
 <= rti.i_limit`` (below), ``s_i >= 0``; at the optimum ``s_v^2`` is the squared band violation,
@@ -32,7 +32,7 @@ Constraints, linearised along the guess: ``|m_b + u| <= rti.m_limit m_max`` (the
 saturation stays inactive, as in the closed-loop NLP; the margin absorbs the error of the
 linearised norm), ``|u_j| <= rti.u_max``,
 and the current limit as a constraint ``|i_g| / i_max - s_i <= rti.i_limit``
-whose slack costs the spec's ``alpha_i s_i^2`` plus an exact L1 penalty
+whose slack costs the loss's ``alpha_i s_i^2`` plus an exact L1 penalty
 ``rti.i_penalty s_i``: the limit holds whenever the QP can keep it, with a
 margin (``i_limit`` < 1) for the error of the linearised norm and of the
 prediction.
@@ -103,7 +103,7 @@ import numpy as np
 
 from . import codegen
 from .backends import CASADI
-from .closed_loop import SIGNALS, signals_function, step
+from .closed_loop import I_A, I_B, K_MRAW, signals_function, step
 from .grid_predictor import NS as N_SEQ, predicted_step, sequence_estimates
 from .per_unit import state_scale
 from .params import Config
@@ -113,7 +113,6 @@ from .scenarios import Profile, disturbance
 __all__ = ["RtiController", "rti_controller", "mpc_rti_rollout", "program_step_times", "run_mpc_rti", "run_mpc_rti_oracle"]
 
 NX, NU, NS = 10, 2, 2
-_K_MRAW = SIGNALS.index("m_norm_raw")
 #: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
 _BIG = 1e3
 #: largest constraint violation of an accepted QP solution (per unit)
@@ -132,7 +131,7 @@ def _per_unit_step(cfg: Config) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
     z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
     eta = z * ca.DM(sc)
     nxt, sig = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
-    return z, u, d, ca.vertcat(*nxt) / ca.DM(sc), sig[_K_MRAW] / cfg.drive.m_max
+    return z, u, d, ca.vertcat(*nxt) / ca.DM(sc), sig[K_MRAW] / cfg.drive.m_max
 
 
 @lru_cache(maxsize=8)
@@ -155,7 +154,7 @@ def _current(cfg: Config) -> ca.Function:
     """SX ``current(z) -> (|i_g| / i_max, its gradient (1, 10))``."""
     sc = state_scale(cfg)
     z = ca.SX.sym("z", NX)
-    i_pu = norm2(CASADI, z[2] * sc[2], z[3] * sc[3]) / cfg.drive.i_max
+    i_pu = norm2(CASADI, z[I_A] * sc[I_A], z[I_B] * sc[I_B]) / cfg.drive.i_max
     return ca.Function("rti_current", [z], [i_pu, ca.jacobian(i_pu, z)])
 
 
@@ -522,7 +521,7 @@ def rti_controller(cfg: Config, oracle: bool, horizon: int | None = None) -> Rti
     # feedback
     form = _Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else _Condensed(cfg, lay)
     Zb, Ub, du, dz, viol = form.feedback(mem[:size], z0)
-    i_meas = ca.sqrt(eta[2] ** 2 + eta[3] ** 2) / cfg.drive.i_max
+    i_meas = ca.sqrt(eta[I_A] ** 2 + eta[I_B] ** 2) / cfg.drive.i_max
     # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
     trusted = i_meas <= ca.if_else(mem[size] > 0.5, cfg.rti.trust_release, cfg.rti.trust_i)
     ok = ca.logic_and(viol <= _FEAS_TOL, trusted)  # false for NaN too

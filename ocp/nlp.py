@@ -1,7 +1,7 @@
 """The offline optimal-control problem of one fault, as one Ipopt NLP built once per horizon.
 
-The OCP of the issue: minimise the spec loss over the rPB offsets ``u_0..u_{T-1}``
-subject to the closed loop of the spec, from ``eta_0`` under a known disturbance
+The OCP of the issue: minimise the loss of ``docs/model.md`` over the rPB offsets ``u_0..u_{T-1}``
+subject to its closed loop (plant and PI cascade), from ``eta_0`` under a known disturbance
 ``d_0..d_{T-1}``. Both formulations below are multiple shooting, take ``eta_0``
 and ``d`` as NLP *parameters* (one solver per horizon serves every fault), run
 Ipopt with the exact Hessian (CasADi AD of the expanded SX graph) and its default
@@ -18,7 +18,7 @@ is :func:`exact_cost` of the NLP's state trajectory, not Ipopt's objective.
 
 ``formulation = "plant"`` (default): exact, in the modulation vector
 -------------------------------------------------------------------
-Three facts of the spec's closed loop make the OCP over an *unrestricted* ``u``
+Three facts of the closed loop of ``docs/model.md`` make the OCP over an *unrestricted* ``u``
 (the paper: "the interconnection between the rPB output and the base system is
 unrestricted") equivalent to a small smooth NLP:
 
@@ -86,7 +86,7 @@ import casadi as ca
 import numpy as np
 
 from .backends import CASADI, NUMPY, Ops
-from .closed_loop import SIGNALS, simulate, step
+from .closed_loop import I_A, I_B, K_M, K_MB, K_MRAW, K_TAU, i_g_norm, simulate, step
 from .executor import interrupt_guard
 from .loss import stage_loss
 from .params import Config
@@ -97,10 +97,6 @@ __all__ = ["smooth_ops", "exact_cost", "OcpSolution", "PlantNlp", "ClosedLoopNlp
 
 NX = 10
 _INF = math.inf
-_K_TAU = SIGNALS.index("tau_m")
-_K_M = SIGNALS.index("m_a")
-_K_MB = SIGNALS.index("mb_a")
-_K_MRAW = SIGNALS.index("m_norm_raw")
 
 
 def smooth_ops(smoothing: float) -> Ops:
@@ -122,8 +118,8 @@ def smooth_ops(smoothing: float) -> Ops:
 
 
 def exact_cost(eta: np.ndarray, cfg: Config) -> float:
-    """Spec loss (mean over steps 1..T, exact barriers) of a state trajectory ``eta`` (T+1, 10)."""
-    return float(np.mean(stage_loss(eta[1:, 1], np.hypot(eta[1:, 2], eta[1:, 3]), cfg, NUMPY)))
+    """The loss of ``docs/model.md`` (mean over steps 1..T, exact barriers) of a state trajectory ``eta`` (T+1, 10)."""
+    return float(np.mean(stage_loss(eta[1:, 1], i_g_norm(eta[1:]), cfg, NUMPY)))
 
 
 def _slacks(v: Any, i_pu: Any, band: float) -> np.ndarray:
@@ -241,7 +237,7 @@ def _controller_along(cfg: Config, steps: int) -> ca.Function:
     d = ca.SX.sym("d", 3)
     e, dd = [eta[i] for i in range(NX)], [d[0], d[1], d[2]]
     _, sig = step(e, [0.0, 0.0], dd, cfg, CASADI)
-    u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])
+    u = ca.vertcat(m[0] - sig[K_MB], m[1] - sig[K_MB + 1])
     nxt, _ = step(e, [u[0], u[1]], dd, cfg, CASADI)
     eta_next = ca.vertcat(plant_next, *nxt[4:])
     f = ca.Function("forced", [eta, plant_next, m, d], [eta_next, u])
@@ -291,7 +287,7 @@ class PlantNlp:
         """Primal vector from ``m`` (T, 2) and the states ``eta`` (T, 10) at steps 1..T."""
         p = self.cfg.drive
         x = eta[:, 1:4]
-        s = _slacks(x[:, 0] / p.v_ref, np.hypot(x[:, 1], x[:, 2]) / p.i_max, p.band)
+        s = _slacks(x[:, 0] / p.v_ref, i_g_norm(eta) / p.i_max, p.band)
         cols = [m, x / self._scale(), s] + ([eta[:, _CTRL] / self._ctrl_scale()] if self.cascade else [])
         return np.hstack(cols).ravel()
 
@@ -319,9 +315,9 @@ class PlantNlp:
         eta0, d = _check_inputs(eta0, d, self.steps)
         base = simulate(self.cfg, eta0, d) if base is None else base
         be = base["eta"]
-        m0, e0 = guess if guess is not None else (base["signals"][:, _K_M:_K_M + 2], be[1:])
+        m0, e0 = guess if guess is not None else (base["signals"][:, K_M:K_M + 2], be[1:])
         sol, stats, elapsed = self.ipopt.call(self.pack(m0, e0), self.parameters(
-            eta0, be[:-1, 0], be[:-1, 4], base["signals"][:, _K_TAU], d))
+            eta0, be[:-1, 0], be[:-1, 4], base["signals"][:, K_TAU], d))
         m, x = self.unpack(np.asarray(sol["x"]).ravel())
         plant = np.column_stack([be[1:, 0], x])
         eta, u = _controller_along(self.cfg, self.steps)(eta0, plant.T, m.T, d.T)
@@ -353,7 +349,7 @@ def _build_plant(cfg: Config, steps: int, max_iter: int | None, warm_start: bool
         eta = [q[0], xs[0], xs[1], xs[2], q[1], cs[0], cs[1], cs[2], cs[3], cs[4]]
         nxt, sig = step(eta, [0.0, 0.0], [q[3], q[4], q[5]], cfg, smooth_ops(cfg.ocp.smoothing))
         g_ctrl = (ca.vertcat(*nxt[5:]) - cn * c_scale) / c_scale
-        g_u = ca.vertcat(m[0] - sig[_K_MB], m[1] - sig[_K_MB + 1])
+        g_u = ca.vertcat(m[0] - sig[K_MB], m[1] - sig[K_MB + 1])
         loss = loss + u_weight * ca.sumsqr(g_u)
         g = ca.vertcat(g_dyn, g_ctrl, g_bar, g_norm, g_u)
         lbg = lbg[:3] + [0.0] * _PC + lbg[3:] + [-_INF, -_INF]
@@ -394,7 +390,7 @@ class ClosedLoopNlp:
     def pack(self, u: np.ndarray, eta: np.ndarray) -> np.ndarray:
         """Primal vector from ``u`` (T, 2) and ``eta`` (T+1, 10); slacks at their optimal values."""
         p = self.cfg.drive
-        s = _slacks(eta[1:, 1] / p.v_ref, np.hypot(eta[1:, 2], eta[1:, 3]) / p.i_max, p.band)
+        s = _slacks(eta[1:, 1] / p.v_ref, i_g_norm(eta[1:]) / p.i_max, p.band)
         return np.hstack([u, eta[1:] / state_scale(self.cfg), s]).ravel()
 
     def solve(self, eta0: np.ndarray, d: np.ndarray,
@@ -427,9 +423,9 @@ def _build_closed_loop(cfg: Config, steps: int, max_iter: int | None, warm_start
                     smooth_ops(cfg.ocp.smoothing))
     g_dyn = (ca.vertcat(*nxt) - z_next * sc) / sc
     v = z_next[1] * sc[1] / p.v_ref
-    i_pu = ca.sqrt(z_next[2] ** 2 + z_next[3] ** 2) * sc[2] / p.i_max
+    i_pu = ca.sqrt(z_next[I_A] ** 2 + z_next[I_B] ** 2) * sc[I_A] / p.i_max
     g_bar, loss = _barrier_rows(v, i_pu, s, cfg)
-    g = ca.vertcat(g_dyn, g_bar, sig[_K_MRAW] / p.m_max)
+    g = ca.vertcat(g_dyn, g_bar, sig[K_MRAW] / p.m_max)
     interval = ca.Function("interval", [z_prev, w, d], [g, loss]).map(steps)
     xv = ca.MX.sym("x", _CW, steps)
     par = ca.MX.sym("p", NX + 3 * steps)
