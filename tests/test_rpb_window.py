@@ -140,4 +140,7 @@ def test_every_tolerant_plug_in_is_its_cascade_on_the_healthy_family():
             for k, va in a.items():
                 if k.startswith("step_time"):  # the controller's computing time, not the drive's behaviour
                     continue
+                if b[k] is None or va is None:  # a metric that does not apply (both)
+                    assert va is None and b[k] is None, (name, sc.name, k)
+                    continue
                 assert va == pytest.approx(b[k], rel=1e-9, abs=1e-9), (name, sc.name, k)
