@@ -243,7 +243,7 @@ def test_a_sweep_over_barrier_weights_compiles_once():
         w = dataclasses.replace(cfg.loss, alpha_nom=k, alpha_v=k * 1e4, alpha_i=k * 1e3)
         res = rollout(model, batch, step.reweighted(cfg.replace(loss=w)), 4)
         res.loss.backward()
-        losses.append(float(res.loss_terms[0]))
+        losses.append(float(res.loss_terms[0].detach()))
         graphs.append(int(counters["stats"]["unique_graphs"]))
     assert graphs[0] >= 1 and graphs[-1] == graphs[0]
     assert losses[0] > 0 and losses[2] == pytest.approx(10 * losses[0], rel=1e-5)  # the weights did change
