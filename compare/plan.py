@@ -87,8 +87,8 @@ def notes(controllers: list[str], specs: str, costly_specs: str) -> list[str]:
     costly = [c for c in controllers if c in all_costly]
     return [f"Controllers: {', '.join(controllers)}. "
             f"{', '.join(costly) if costly else 'The costly controllers (' + ', '.join(all_costly) + ')'} run on "
-            f"`{costly_specs}` only: a run of theirs costs minutes, and this default keeps the whole "
-            f"suite within 10 minutes on 2 cores. The others run on `{specs}`.",
+            f"`{costly_specs}` only: a run of theirs costs minutes (docs/performance.md has the suite's "
+            f"wall time). The others run on `{specs}`.",
             "Mismatch scenarios: the plant's C or L is off by the factor shown; every controller keeps the "
             "nominal model; the initial state is the mismatched plant's own operating point; the OCP bound "
             "is solved on the mismatched plant (the best any controller could do knowing the true plant).",
