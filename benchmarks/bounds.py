@@ -93,7 +93,7 @@ def main() -> None:
                 "solver_success_fraction": float(tr["solver_success"].mean())}
             trajs[label] = tr
         plot_trajectories(trajs, cfg, out / f"mpc_{prof.name}.png", title=f"NMPC on {prof.name}")
-    print(json.dumps(report, indent=1))
+    print(json.dumps(report, indent=1, allow_nan=False))
 
 
 if __name__ == "__main__":

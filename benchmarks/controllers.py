@@ -187,7 +187,7 @@ def main() -> None:
         print(f"{name:36s} {1e6 * r['t_median']:9.1f} {1e6 * r['t_p95']:9.1f} {1e6 * r['t_max']:9.1f} "
               f"{r['t_ratio']:7.3f} {r['t_p95_ratio']:7.3f} {rel}  {qual}")
     if args.out:
-        Path(args.out).write_text(json.dumps({"h": h, "machine": platform.machine(), "results": results}, indent=1))
+        Path(args.out).write_text(json.dumps({"h": h, "machine": platform.machine(), "results": results}, indent=1, allow_nan=False))
 
 
 if __name__ == "__main__":
