@@ -82,7 +82,8 @@ def mpc_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: bool
     steps = profile.steps
     d_true = disturbance(profile, plant.drive)
     # causal: the sequence estimates of ocp.grid_predictor, row t from the measurements of steps 0..t only
-    d_model = disturbance(dataclasses.replace(profile, steps=steps + n), cfg.drive) if oracle else \
+    # the oracle: the future disturbance of the drive it acts on (its grid may be off the model's V_g, f_grid)
+    d_model = disturbance(dataclasses.replace(profile, steps=steps + n), plant.drive) if oracle else \
         sequence_estimates(d_true, cfg)
     f_plant = closed_loop_function(plant)
     f_sig = signals_function(cfg)

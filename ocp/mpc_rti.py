@@ -591,7 +591,8 @@ def mpc_rti_rollout(cfg: Config, profile: Profile, eta0: np.ndarray, *, oracle: 
     steps = profile.steps
     d_true = disturbance(profile, plant.drive)
     seq = sequence_estimates(d_true, cfg)  # causal: row t from the measurements of steps 0..t only
-    d_future = disturbance(dataclasses.replace(profile, steps=steps + n + 1), cfg.drive) if oracle else None
+    # the oracle is told the future disturbance of the drive it acts on (its grid may be off the model's V_g, f_grid)
+    d_future = disturbance(dataclasses.replace(profile, steps=steps + n + 1), plant.drive) if oracle else None
     d_ins = [ctl.d_in(d_future, seq, t) for t in range(steps)]
     f_plant = closed_loop_function(plant)
     plant_so = codegen.compile_function(f_plant) if use_c else None

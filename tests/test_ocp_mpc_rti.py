@@ -187,3 +187,17 @@ def test_the_terminal_cost_is_the_cost_to_go_of_the_linearised_cascade(cfg):
     for load in (0.3, 0.5):
         z = operating_point(cfg, load) / sc
         assert np.abs(z_eq + S * (load - cfg.drive.load_fraction) * cfg.drive.tau_max - z).max() <= 2e-3
+
+
+@needs_cc
+def test_the_oracle_is_told_the_future_of_the_grid_it_acts_on(cfg):
+    """A healthy grid 10 % above the model's V_g: the oracle predicts with the plant's own future (it tripped at
+    step 37 when told the model's nominal grid) and stays at the operating point like the causal controller."""
+    from ocp.scenarios import Profile
+    from ocp.steady_state import initial_state
+
+    plant = cfg.replace(drive=dataclasses.replace(cfg.drive, V_g=1.1 * cfg.drive.V_g))
+    prof = Profile(300)
+    out = mpc_rti_rollout(cfg, prof, initial_state(plant, prof), oracle=True, plant_cfg=plant)
+    assert out["solver_success"].all()
+    assert np.abs(out["eta"][:, 1] - cfg.drive.v_ref).max() < 1.0
