@@ -8,8 +8,8 @@ import sys
 from pathlib import Path
 
 from afe.common import document_stdout
-from ocp.executor import ExecutorError, Terminated, WorkFailed, sigterm_as_interrupt
-from ocp.params import ConfigError
+from ocp.runtime.executor import ExecutorError, Terminated, WorkFailed, sigterm_as_interrupt
+from ocp.model.params import ConfigError
 
 #: modules that define ``register(subparsers)``, in the order of ``afe --help``
 COMMAND_MODULES = (

@@ -7,12 +7,12 @@ import os
 import sys
 
 from afe.common import MAX_STEPS, add_common, bounded_int, config_from, max_workers, out_dir, print_json, seconds
-from ocp.atomic import atomic_write
-from ocp.bounds import bound_profiles, default_cache, timing_summary
-from ocp.executor import WORKER_TIMEOUT
-from ocp.jsonio import dumps
-from ocp.params import Config
-from ocp.scenarios import Profile, fault_set, parse_profile, test_profile
+from ocp.runtime.atomic import atomic_write
+from ocp.optimal.bounds import bound_profiles, default_cache, timing_summary
+from ocp.runtime.executor import WORKER_TIMEOUT
+from ocp.runtime.jsonio import dumps
+from ocp.model.params import Config
+from ocp.model.scenarios import Profile, fault_set, parse_profile, test_profile
 
 SETS = ("train", "heldout", "test")
 #: figures of ``--json`` per fault, besides the replayed metrics

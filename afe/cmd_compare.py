@@ -12,14 +12,14 @@ from pathlib import Path
 from typing import Any
 
 from afe.common import add_common, bounded_int, config_from, max_workers, out_dir, print_json, seconds
-from compare import controllers as registry
-from compare.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
-from compare.report import REPORT_FILES, write_report
-from compare.scenarios import FAMILIES
-from compare.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
-from ocp.executor import WORKER_TIMEOUT
-from ocp.params import Config
-from ocp.scenarios import test_profile
+from compare.run import controllers as registry
+from compare.report.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
+from compare.report.document import REPORT_FILES, write_report
+from compare.run.scenarios import FAMILIES
+from compare.run.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
+from ocp.runtime.executor import WORKER_TIMEOUT
+from ocp.model.params import Config
+from ocp.model.scenarios import test_profile
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -54,7 +54,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _check_gains(path: Path, cfg: Config) -> None:
-    from ocp.pi_variants import gains_file
+    from ocp.control.cascades import gains_file
 
     gains_file(path)
 

@@ -9,13 +9,13 @@ from typing import Any
 import numpy as np
 
 from afe.common import MAX_STEPS, add_common, bounded_int, config_from, out_dir, print_json, refuse_overwrite, save_npz
-from compare import controllers as registry
-from compare.metrics import protection_trips
-from ocp.figures import plot_trajectories
-from ocp.metrics import STEP_TIME_KEYS, step_time_summary, trajectory_metrics
-from ocp.params import Config
-from ocp.scenarios import parse_profile
-from ocp.steady_state import initial_state
+from compare.run import controllers as registry
+from compare.run.metrics import protection_trips
+from ocp.analysis.figures import plot_trajectories
+from ocp.model.metrics import STEP_TIME_KEYS, step_time_summary, trajectory_metrics
+from ocp.model.params import Config
+from ocp.model.scenarios import parse_profile
+from ocp.model.steady_state import initial_state
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _trip_text(m: dict[str, Any], cfg: Config) -> str:
-    """Which limits a tripped run passed, and first when (steps of :func:`compare.metrics.protection_trips`)."""
+    """Which limits a tripped run passed, and first when (steps of :func:`compare.run.metrics.protection_trips`)."""
     p, lim = cfg.drive, cfg.protection
     what = []
     if m["trip_step_i_g"] is not None:

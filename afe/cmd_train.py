@@ -7,7 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from afe.common import MAX_EPOCHS, add_common, bounded_int, config_from, max_workers, out_dir, print_json
-from ocp.params import ConfigError
+from ocp.model.params import ConfigError
 
 
 def register(sub: argparse._SubParsersAction) -> None:

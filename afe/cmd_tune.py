@@ -12,11 +12,11 @@ import numpy as np
 from tqdm import tqdm
 
 from afe.common import MAX_ITERATIONS, add_common, bounded_int, config_from, out_dir, output_dir, print_json, refuse_overwrite
-from ocp import jsonio
-from ocp.atomic import atomic_write
-from ocp.params import Config, ConfigError, ControllerParams, dumps_config, load_config, save_config
-from ocp.pi_optimize import LOOP_GAINS, OptimizeSettings, margin_rows, optimize_gains, set_costs
-from ocp.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
+from ocp.runtime import jsonio
+from ocp.runtime.atomic import atomic_write
+from ocp.model.params import Config, ConfigError, ControllerParams, dumps_config, load_config, save_config
+from ocp.analysis.pi_optimize import LOOP_GAINS, OptimizeSettings, margin_rows, optimize_gains, set_costs
+from ocp.analysis.tuning import LOOPS, analyse, gains_from_targets, save_plots, targets_from_specs, unstable_loops
 
 _PLOTS = [f"bode_{lp}.png" for lp in LOOPS] + ["pzmap.png"]
 #: controller fields reported with the analysis
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--optimize", action="store_true",
                    help="choose the gains (speed, DC-link and current PI, DC filter corners) that minimise the "
                         "barrier cost over training faults, keeping the nominal tracking and a phase margin of "
-                        "30 deg (ocp.pi_optimize); writes OUT/gains.toml and OUT/summary.json")
+                        "30 deg (ocp.analysis.pi_optimize); writes OUT/gains.toml and OUT/summary.json")
     p.add_argument("--feedforward", action="store_true",
                    help="with --optimize: also tune the load-power feedforward gain controller.K_ff (from 1)")
     d = OptimizeSettings()
@@ -131,7 +131,7 @@ def _num(x: Any, fmt: str = ".4g") -> str:
 
 
 def format_report(r: dict[str, Any]) -> str:
-    """Readable text of the report of :func:`ocp.tuning.analyse`."""
+    """Readable text of the report of :func:`ocp.analysis.tuning.analyse`."""
     lines = [f"closed loop (dq, exact Jacobians): max |eig| = {r['max_abs_eigenvalue']:.8f} "
              f"({'stable' if r['stable'] else 'UNSTABLE'})"]
     if "gains" in r:

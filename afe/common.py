@@ -12,9 +12,9 @@ import tempfile
 from pathlib import Path
 from typing import Any, Callable, Iterator, TextIO
 
-from ocp import stored
-from ocp.jsonio import dumps
-from ocp.params import Config, load_config
+from ocp.runtime import stored
+from ocp.runtime.jsonio import dumps
+from ocp.model.params import Config, load_config
 
 __all__ = ["MAX_STEPS", "MAX_ITERATIONS", "MAX_EPOCHS", "WORKERS_PER_CPU", "LOCK_NAME", "FolderBusy", "add_common",
            "config_from", "bounded_int", "max_workers", "seconds", "document_stdout", "lock_folder", "out_dir",
@@ -199,6 +199,6 @@ def refuse_overwrite(paths: list[Path], force: bool) -> None:
 
 
 def save_npz(path: Path, **arrays: Any) -> Path:
-    """Atomic ``np.savez_compressed`` (:func:`ocp.stored.save_npz`); ``path``."""
+    """Atomic ``np.savez_compressed`` (:func:`ocp.runtime.stored.save_npz`); ``path``."""
     stored.save_npz(path, arrays)
     return Path(path)

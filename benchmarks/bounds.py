@@ -3,7 +3,7 @@
 Run: ``.venv/bin/python benchmarks/bounds.py [--heldout N] [--train N] [--workers W] [--mpc-steps S]
 [--out DIR]``. Prints one JSON document; figures (PNG) of the bound and MPC
 trajectories against the base controller go to ``--out``. Bounds are cached
-(``--cache``, default ``ocp.bounds.default_cache()``), so a rerun is quick; set
+(``--cache``, default ``ocp.optimal.bounds.default_cache()``), so a rerun is quick; set
 ``--cache`` to an empty folder to time the solves again.
 """
 
@@ -16,15 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from compare.scenarios import family
-from ocp.bounds import bound_profiles, default_cache, load_trajectory, timing_summary
-from ocp.closed_loop import simulate
-from ocp.figures import plot_trajectories
-from ocp.metrics import step_time_summary, trajectory_metrics
-from ocp.mpc import mpc_rollout
-from ocp.params import Config
-from ocp.scenarios import Fault, Profile, disturbance, fault_set, phase_drop
-from ocp.steady_state import operating_point
+from compare.run.scenarios import family
+from ocp.optimal.bounds import bound_profiles, default_cache, load_trajectory, timing_summary
+from ocp.model.closed_loop import simulate
+from ocp.analysis.figures import plot_trajectories
+from ocp.model.metrics import step_time_summary, trajectory_metrics
+from ocp.control import driver
+from ocp.control.mpc import Mpc
+from ocp.model.params import Config
+from ocp.model.scenarios import Fault, Profile, disturbance, fault_set, phase_drop
+from ocp.model.steady_state import operating_point
 
 KEYS = ("cost", "v_dc_min", "time_outside_band", "longest_violation", "i_g_max", "time_above_i_max")
 
@@ -85,7 +86,7 @@ def main() -> None:
         trajs = {}
         for oracle in (False, True):
             label = "mpc-oracle" if oracle else "mpc"
-            tr = mpc_rollout(cfg, prof, eta0, oracle=oracle)
+            tr = driver.run(Mpc(cfg, oracle), cfg, prof, eta0)
             st = tr["step_time"]
             m = trajectory_metrics(tr, cfg)
             report[f"{label}_{prof.name}"] = {

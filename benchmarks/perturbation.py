@@ -8,19 +8,17 @@ Each run is done twice: from the scenario's initial state ``eta0`` (the plant's 
 profile's load, as the compare suite starts it) and from ``eta0 * (1 + rel * s)`` with ``s`` a seeded
 random sign per state; a controller that starts from its own cascade's operating point instead
 (rpb-robust, the pi-* variants) gets the same factors as its runner's ``eta0_scale`` and applies them
-to that point. Metrics are :func:`compare.metrics.scenario_metrics` against the base controller
+to that point. Metrics are :func:`compare.run.metrics.scenario_metrics` against the base controller
 run from the same state. Prints per controller the largest change of v_dc min (V), of the time outside
 the band (ms) and of the cost (relative), the runs that flip between finished and failed or diverged,
 and every scenario where v_dc min moved by more than ``--flag-v`` (default 1 V). It doubles the runs of
 the selection: keep it to a subset on a shared machine (the default subset takes a few minutes).
-``mpc-rti`` runs without its timing replays (``rti.timing_replays = 0``, ``rti.python_steps = 0``): they
-do not change its trajectory. The costly Ipopt controllers run only when named.
+The costly Ipopt controllers run only when named.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import time
@@ -29,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from compare import controllers as registry
-from compare.metrics import scenario_metrics
-from compare.scenarios import Scenario, select
-from ocp.params import Config
-from ocp.steady_state import initial_state
+from compare.run import controllers as registry
+from compare.run.metrics import scenario_metrics
+from compare.run.scenarios import Scenario, select
+from ocp.model.params import Config
+from ocp.model.steady_state import initial_state
 
 DEFAULT_SCENARIOS = "test_first,symmetric,two_phase,partial_load:0-3,robust:0-4"
 KEYS = ("v_dc_min", "time_outside_band", "cost")
@@ -43,7 +41,7 @@ def run_from(cfg: Config, sc: Scenario, name: str, eta0: np.ndarray, scale: np.n
              ) -> dict[str, float] | str:
     """The metrics of controller ``name`` on ``sc`` from ``eta0`` (10,) times ``scale`` (10,) per state, or the
     error of a failed run; a runner that starts from an operating point of its own gets ``scale`` as
-    ``eta0_scale`` (:mod:`compare.controllers`), so that the perturbation reaches it too."""
+    ``eta0_scale`` (:mod:`compare.run.controllers`), so that the perturbation reaches it too."""
     plant = sc.plant_cfg(cfg)
     start, extra = (eta0, {}) if scale is None else (eta0 * scale, {"eta0_scale": scale})
     try:
@@ -83,7 +81,6 @@ def main() -> None:
     if not (args.rel > 0 and math.isfinite(args.rel)):
         raise SystemExit(f"--rel = {args.rel} is invalid: must be a positive number")
     cfg = Config()
-    cfg = cfg.replace(rti=dataclasses.replace(cfg.rti, timing_replays=0, python_steps=0))
     avail = registry.availability()
     names = args.controllers.split(",") if args.controllers else \
         [c for c in registry.closed_loop() if not registry.get(c).costly and avail[c] == "ok"]

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import torch
 
-from ocp.closed_loop import _rollout, simulate, torch_step
-from ocp.params import Config
-from ocp.scenarios import disturbance, test_profile
-from ocp.steady_state import operating_point
+from ocp.model.closed_loop import _rollout, simulate, torch_step
+from ocp.model.params import Config
+from ocp.model.scenarios import disturbance, test_profile
+from ocp.model.steady_state import operating_point
 
 
 def _median_time(fn, repeats: int) -> float:

@@ -58,13 +58,13 @@ from typing import Callable
 
 import torch
 
-from ocp.backends import TORCH
-from ocp.closed_loop import I_A, I_B, torch_step
-from ocp.loss import stage_loss
-from ocp.params import Config
-from ocp.pi_cascade import norm2
-from ocp.scenarios import fault_set
-from ocp.steady_state import operating_point
+from ocp.model.backends import TORCH
+from ocp.model.closed_loop import I_A, I_B, torch_step
+from ocp.model.loss import stage_loss
+from ocp.model.params import Config
+from ocp.model.pi_cascade import norm2
+from ocp.model.scenarios import fault_set
+from ocp.model.steady_state import operating_point
 from rpb.distributed import SINGLE, Group, spawn
 from rpb.imc import (MLP_INPUTS, REN_MEASURED, Batch, RpbModel, input_scale, make_batch, make_step, rollout,
                      state_base)

@@ -6,7 +6,7 @@ Its metadata (string to string, JSON values) records the format, the model
 dimensions, the config hash of the sections the controller depends on
 (``drive``, ``controller``, ``loss``, ``rpb``) with those sections in full
 (so that a mismatch can be named), the package version and the training
-seeds. Loading checks all of it and raises :class:`ocp.params.ConfigError`
+seeds. Loading checks all of it and raises :class:`ocp.model.params.ConfigError`
 (a ValueError) naming what does not match. A key that the stored sections
 lack was added to the config after the checkpoint was written and counts as
 its default (a new key's default keeps the earlier model, e.g. ``rpb.gamma =
@@ -25,8 +25,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from ocp.atomic import atomic_write
-from ocp.params import Config, ConfigError, config_hash
+from ocp.runtime.atomic import atomic_write
+from ocp.model.params import Config, ConfigError, config_hash
 
 from .imc import N_MLP_IN, N_REN_IN, RpbModel
 

@@ -34,7 +34,7 @@ import torch.multiprocessing as mp
 from torch import Tensor
 from tqdm import tqdm
 
-from ocp.executor import WorkFailed, die_with_parent
+from ocp.runtime.executor import WorkFailed, die_with_parent
 
 __all__ = ["Group", "SINGLE", "from_env", "spawn"]
 
@@ -122,11 +122,11 @@ def _child(rank: int, world: int, port: int, parent: int, errors: Any, fn: Calla
 def spawn(fn: Callable[..., Any], nproc: int, *args: Any, **kwargs: Any) -> None:
     """Run ``fn(group, *args, **kwargs)`` in ``nproc`` new processes on this machine (spawned, gloo).
 
-    The processes die with this one, whatever ends it (:func:`ocp.executor.die_with_parent`); when
+    The processes die with this one, whatever ends it (:func:`ocp.runtime.executor.die_with_parent`); when
     this one is interrupted (Ctrl-C, SIGTERM) or one of them ends without finishing, the others are
     killed. A ValueError raised in a process (a diverged loss, a config that does not match) is raised
     here again, the same type with the same message; any other failure (a process killed by a signal,
-    another exception) as :class:`ocp.executor.WorkFailed` in one line naming the process.
+    another exception) as :class:`ocp.runtime.executor.WorkFailed` in one line naming the process.
     """
     ctx = mp.get_context("spawn")
     # one pipe per process for its error (a pipe, unlike a queue, holds no semaphore that a killed process

@@ -3,24 +3,18 @@
 The weights of a checkpoint become constant matrices in CasADi SX
 expressions of the same equations as :mod:`rpb.imc` (same input scaling,
 same order of operations), and the IMC loop is closed around the benchmark's
-own closed-loop function: the plant is
-``closed_loop_function(plant_cfg)`` driven by the real disturbance, the
-internal model ``closed_loop_function(cfg)`` driven by the nominal grid
-voltage. The rollout is one ``mapaccum`` over the augmented state
-``z = [eta (10), hat (10), x_ren (n)]``. The window ``sigma`` is a causal
-function of the measured grid voltage alone (:func:`rpb.imc.window`), so it
-is computed before the rollout, step for step what an online evaluation
-gives.
-
-Generated C (:mod:`ocp.codegen`): :func:`controller_c` compiles
-:func:`controller_function` (its weights are constants of the code, so the
-cached library is keyed by them) and calls it through ``ctypes``;
-:func:`rollout_c` closes the loop around it, step by step as a drive would.
+own closed-loop function: the internal model is ``closed_loop_function(cfg)``
+driven by the nominal grid voltage. :class:`RpbController` is the plug-in as
+an :class:`ocp.control.protocol.Controller`: per step it updates the window
+``sigma`` from the measured grid voltage (:func:`rpb.imc.make_window`) and
+evaluates :func:`controller_function`, in generated C
+(:mod:`ocp.runtime.codegen`; its weights are constants of the code, so the
+cached library is keyed by them) or on CasADi's virtual machine; the driver
+(:mod:`ocp.control.driver`) closes the loop around it as a drive would.
 """
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,17 +22,18 @@ import casadi as ca
 import numpy as np
 import torch
 
-from ocp import codegen
-from ocp.closed_loop import closed_loop_function, signals_function
-from ocp.params import Config
-from ocp.scenarios import Profile, disturbance
-from ocp.steady_state import initial_state
+from ocp.control import driver
+from ocp.control.protocol import Program, Trajectory
+from ocp.model.closed_loop import closed_loop_function
+from ocp.model.params import Config, ControllerParams
+from ocp.model.scenarios import Profile, disturbance
+from ocp.runtime import codegen
 
 from .checkpoint import load_controller, load_model
-from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, state_base, window
+from .imc import MLP_INPUTS, REN_MEASURED, RpbModel, input_scale, make_window, state_base
 
-__all__ = ["SHIPPED", "ROBUST", "controller_function", "imc_step_function", "controller_c", "rollout_c", "run_rpb",
-           "run_rpb_robust"]
+__all__ = ["SHIPPED", "ROBUST", "controller_function", "controller_c", "RpbController", "make_rpb", "make_rpb_robust",
+           "run_rpb"]
 
 #: the shipped controller, trained with the defaults (``afe train``), see rpb/checkpoints/paper.json
 SHIPPED = Path(__file__).parent / "checkpoints" / "paper.safetensors"
@@ -110,18 +105,6 @@ def controller_function(model: RpbModel, cfg: Config) -> ca.Function:
                        ["eta", "hat", "x", "d", "d_nom", "sigma"], ["u", "x_next", "hat_next"])
 
 
-def imc_step_function(model: RpbModel, cfg: Config, plant_cfg: Config | None = None) -> ca.Function:
-    """``imc(z[20+n], inp[7]) -> (z_next, u[2])`` with ``z = [eta, hat, x]``, ``inp = [d, d_nom, sigma]``."""
-    n = model.ren.n_states
-    z, inp = ca.SX.sym("z", 20 + n), ca.SX.sym("inp", 7)
-    eta, hat, x = z[:10], z[10:20], z[20:]
-    d, dn, sig = inp[:3], inp[3:6], inp[6]
-    u, x_next, hat_next = controller_function(model, cfg)(eta, hat, x, d, dn, sig)
-    eta_next = closed_loop_function(plant_cfg or cfg)(eta, u, d)
-    return ca.Function("imc", [z, inp], [ca.vertcat(eta_next, hat_next, x_next), u], ["z", "inp"],
-                       ["z_next", "u"])
-
-
 def controller_c(model: RpbModel, cfg: Config) -> codegen.CFunction | None:
     """:func:`controller_function` as generated C behind ``ctypes``; None without a C compiler."""
     f = controller_function(model, cfg)
@@ -129,127 +112,96 @@ def controller_c(model: RpbModel, cfg: Config) -> codegen.CFunction | None:
     return None if so is None else codegen.CFunction(f, so)
 
 
-def _step_times(ctrl: ca.Function, z: np.ndarray, inp: np.ndarray, n: int) -> np.ndarray:
-    """Seconds per call of the controller function at each step of the trajectory."""
-    out = np.empty(z.shape[0] - 1)
-    for t in range(out.size):
-        args = (z[t, :10], z[t, 10:20], z[t, 20:20 + n], inp[t, :3], inp[t, 3:6], inp[t, 6])
-        t0 = time.perf_counter()
-        ctrl(*args)
-        out[t] = time.perf_counter() - t0
-    return out
-
-
-def _step_times_c(cf: codegen.CFunction, z: np.ndarray, inp: np.ndarray, n: int) -> np.ndarray:
-    """Seconds per call of the C controller (inputs written into its buffers, call, ``u`` read)."""
-    out = np.empty(z.shape[0] - 1)
-    ins = cf.inputs
-    for t in range(out.size):
-        t0 = time.perf_counter()
-        ins[0][:], ins[1][:], ins[2][:] = z[t, :10], z[t, 10:20], z[t, 20:20 + n]
-        ins[3][:], ins[4][:], ins[5][:] = inp[t, :3], inp[t, 3:6], inp[t, 6]
-        cf()
-        cf.outputs[0].copy()
-        out[t] = time.perf_counter() - t0
-    return out
-
-
-def rollout_c(model: RpbModel, cfg: Config, profile: Profile, eta0: np.ndarray,
-              plant_cfg: Config | None = None) -> dict[str, np.ndarray] | None:
-    """The IMC loop with the generated-C controller, one step at a time; None without a C compiler.
-
-    Returns ``eta`` (T+1, 10), ``u`` (T, 2), the controller's inputs ``hat`` (T, 10) and ``x``
-    (T, n) at each step, ``d``, ``d_nom`` (T, 3), ``sigma`` (T,) and ``step_time`` (T,) s (the C
-    controller calls, through ``ctypes``), for comparison with the CasADi rollout of
-    :func:`run_rpb` and with the torch step.
-    """
-    cf = controller_c(model, cfg)
-    if cf is None:
-        return None
-    plant = closed_loop_function(plant_cfg or cfg)
-    d = disturbance(profile, (plant_cfg or cfg).drive)
-    d_nom = disturbance(profile, cfg.drive, nominal=True)
-    sigma = window(d[:, 1:3], cfg)
-    T = d.shape[0]
-    eta = np.zeros((T + 1, 10))
-    eta[0] = np.asarray(eta0, dtype=float).reshape(10)
-    u = np.zeros((T, 2))
-    hat, x = np.zeros((T, 10)), np.zeros((T, model.ren.n_states))
-    step_time = np.zeros(T)
-    cf.inputs[1][:] = eta[0]
-    for t in range(T):
-        hat[t], x[t] = cf.inputs[1], cf.inputs[2]
-        t0 = time.perf_counter()
-        cf.inputs[0][:] = eta[t]
-        cf.inputs[3][:], cf.inputs[4][:], cf.inputs[5][:] = d[t], d_nom[t], sigma[t]
-        cf()
-        u[t] = cf.outputs[0]
-        cf.swap(2, 1)  # x_next -> x
-        cf.swap(1, 2)  # hat_next -> hat
-        step_time[t] = time.perf_counter() - t0
-        eta[t + 1] = np.asarray(plant(eta[t], u[t], d[t])).ravel()
-    return {"eta": eta, "u": u, "hat": hat, "x": x, "d": d, "d_nom": d_nom, "sigma": sigma, "step_time": step_time}
-
-
-def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-            checkpoint: str | Path | None = None, model: RpbModel | None = None,
-            **_: Any) -> dict[str, np.ndarray]:
-    """Simulate the benchmark with rPB on ``profile`` from ``eta0`` (the runner of ``afe simulate``).
+class RpbController:
+    """rPB as a controller (:class:`ocp.control.protocol.Controller`): its window, REN and MLP and its internal
+    model, one step per call.
 
     Parameters
     ----------
-    cfg : the model the controller knows (must match the checkpoint)
-    plant_cfg : the drive it acts on (default ``cfg``)
-    checkpoint : a checkpoint file (default :data:`SHIPPED`); ignored when ``model`` is given
+    model : the trained REN and MLP
+    cfg : the configuration it was trained with (its ``rpb`` window and its cascade's gains, which its
+        internal model runs)
+    cascade : the gains of the cascade it plugs into where they are not those of the run's model (the
+        driver then runs the plant with them), else None
+    path : ``"c"`` (generated C through ctypes), ``"python"`` (the CasADi Function) or ``"auto"`` (C when a
+        compiler exists)
 
-    Returns
-    -------
-    The dict of :func:`ocp.closed_loop.simulate` (``eta`` (T+1, 10), ``d``, ``u`` (T, 2),
-    ``signals``) plus ``sigma`` (T,) and ``step_time`` (T,): the seconds of one
-    call of :func:`controller_function` (REN, MLP and internal model; CasADi
-    SX virtual machine, call overhead included) at each step, timed one call
-    at a time on the states of this trajectory; with a C compiler also
-    ``step_time_c`` (T,), the same calls of the generated C (:func:`controller_c`), and
-    ``step_time_py``, the same as ``step_time``.
+    The internal model's nominal disturbance ``d_nom`` is the profile's load torque and the nominal grid
+    voltage (:func:`ocp.model.scenarios.disturbance` with ``nominal=True``), as in training.
     """
-    plant = plant_cfg or cfg
-    if model is None:
-        model = load_model(checkpoint if checkpoint is not None else SHIPPED, cfg)
-    d = disturbance(profile, plant.drive)
-    d_nom = disturbance(profile, cfg.drive, nominal=True)
-    sigma = window(d[:, 1:3], cfg)
-    T, n = d.shape[0], model.ren.n_states
-    eta0 = np.asarray(eta0, dtype=float).reshape(10)
-    z0 = np.concatenate([eta0, eta0, np.zeros(n)])
-    inp = np.column_stack([d, d_nom, sigma])
-    step = imc_step_function(model, cfg, plant)
-    z_traj, u = step.mapaccum("imc_rollout", T)(z0, inp.T)
-    z = np.vstack([z0, np.asarray(z_traj).T])
-    u = np.asarray(u).T
-    eta = z[:, :10]
-    signals = np.asarray(signals_function(plant).map(T)(eta[:-1].T, u.T, d.T)).T
-    step_time = _step_times(controller_function(model, cfg), z, inp, n)
-    out = {"eta": eta, "d": d, "u": u, "signals": signals, "sigma": sigma, "step_time": step_time}
-    cf = controller_c(model, cfg)
-    if cf is not None:
-        out.update(step_time_py=step_time, step_time_c=_step_times_c(cf, z, inp, n))
-    return out
+
+    def __init__(self, model: RpbModel, cfg: Config, cascade: ControllerParams | None = None, path: str = "auto"):
+        if path not in ("auto", "c", "python"):
+            raise ValueError(f"path = {path!r} is invalid: must be 'auto', 'c' or 'python'")
+        self.cfg, self.cascade, self.n = cfg, cascade, model.ren.n_states
+        self._f = controller_function(model, cfg)
+        self._cf = controller_c(model, cfg) if path != "python" else None
+        if path == "c" and self._cf is None:
+            raise RuntimeError("the C path needs a C compiler")
+        self.in_c = self._cf is not None
+
+    def reset(self, eta0: np.ndarray, profile: Profile, plant: Config) -> None:
+        """``hat_0 = eta0`` (the known initial state), a zero REN state, a shut window."""
+        self._hat, self._x = np.array(eta0, dtype=float), np.zeros(self.n)
+        self._d_nom = disturbance(profile, self.cfg.drive, nominal=True)
+        self._window = make_window(self.cfg)
+        self._sigma = np.zeros(profile.steps)
+        self._t = 0
+        self._first: list[np.ndarray] = []
+        self._inputs: list[list[np.ndarray]] = []
+
+    def step(self, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """``u`` (2,) from the measured state and disturbance; the internal model steps with it."""
+        t, sigma = self._t, float(self._window.update(d[1:3]))
+        self._sigma[t] = sigma
+        self._t += 1
+        if t == 0:  # what the C program needs: the first call's inputs, then those not carried
+            self._first = [eta, self._hat, self._x, d, self._d_nom[0], np.array([sigma])]
+        else:
+            self._inputs.append([eta, d, self._d_nom[t], np.array([sigma])])
+        if self._cf is None:
+            u, self._x, self._hat = (np.asarray(v).ravel() for v in
+                                     self._f(eta, self._hat, self._x, d, self._d_nom[t], sigma))
+            return u
+        cf = self._cf
+        cf.inputs[0][:], cf.inputs[1][:], cf.inputs[2][:] = eta, self._hat, self._x
+        cf.inputs[3][:], cf.inputs[4][:], cf.inputs[5][:] = d, self._d_nom[t], sigma
+        cf()
+        self._x, self._hat = cf.outputs[1].copy(), cf.outputs[2].copy()
+        return cf.outputs[0].copy()
+
+    def record(self) -> dict[str, np.ndarray]:
+        """``sigma`` (T,): the window at each step."""
+        return {"sigma": self._sigma}
+
+    def program(self) -> Program | None:
+        """The run's controller calls (the REN state and the model's prediction carried), for timing in a C
+        program; None off the C path."""
+        if not self.in_c or not self._first:
+            return None
+        return Program(function=self._f, first=self._first, inputs=self._inputs, carry=[(1, 2), (2, 1)], libs=())
 
 
-def run_rpb_robust(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
-                   checkpoint: str | Path | None = None, eta0_scale: np.ndarray | None = None,
-                   **_: Any) -> dict[str, np.ndarray]:
-    """:func:`run_rpb` with the robust controller (:data:`ROBUST`, or ``checkpoint``), in the ``rpb`` and
-    ``controller`` configuration it was trained with (:func:`rpb.checkpoint.load_controller`).
+def make_rpb(cfg: Config, *, checkpoint: str | Path | None = None, model: RpbModel | None = None,
+             path: str = "auto", **_: Any) -> RpbController:
+    """``rpb``: the paper's plug-in from ``checkpoint`` (default :data:`SHIPPED`; ``model`` instead of a file),
+    on ``cfg``'s cascade (it must match the checkpoint)."""
+    return RpbController(model if model is not None else load_model(checkpoint if checkpoint is not None else SHIPPED,
+                                                                    cfg), cfg, path=path)
 
-    On a cascade of its own (gains other than ``cfg``'s) the drive runs that
-    cascade, on ``plant_cfg``'s drive, and starts from that cascade's operating
-    point at the profile's load (``eta0`` gives way to it), times ``eta0_scale``
-    (10,) per state where given (a perturbation check).
-    """
+
+def make_rpb_robust(cfg: Config, *, checkpoint: str | Path | None = None, path: str = "auto",
+                    **_: Any) -> RpbController:
+    """``rpb-robust``: the robust plug-in (:data:`ROBUST`, or ``checkpoint``) in the ``rpb`` and ``controller``
+    configuration it was trained with (:func:`rpb.checkpoint.load_controller`), on its own cascade."""
     model, own = load_controller(checkpoint if checkpoint is not None else ROBUST, cfg)
-    plant = (plant_cfg or cfg).replace(controller=own.controller)
-    if own.controller != cfg.controller:
-        eta0 = initial_state(plant, profile)
-        eta0 = eta0 if eta0_scale is None else eta0 * eta0_scale
-    return run_rpb(own, profile, eta0, plant_cfg=plant, model=model)
+    return RpbController(model, own, own.controller if own.controller != cfg.controller else None, path)
+
+
+def run_rpb(cfg: Config, profile: Profile, eta0: np.ndarray, *, plant_cfg: Config | None = None,
+            checkpoint: str | Path | None = None, model: RpbModel | None = None, path: str = "auto",
+            time_program: bool = False) -> Trajectory:
+    """rPB (:func:`make_rpb`) in closed loop on ``profile`` from ``eta0`` (:func:`ocp.control.driver.run`):
+    ``sigma`` (T,) besides the trajectory."""
+    return driver.run(make_rpb(cfg, checkpoint=checkpoint, model=model, path=path), cfg, profile, eta0,
+                      plant_cfg=plant_cfg, time_program=time_program)

@@ -17,7 +17,7 @@ prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
   nominal disturbance and the fault that ``p_hat`` reconstructs, plus
   ``tau_l`` (the other component of d), ``v_dc`` and ``i_g``.
 - ``u_t = M_2 * M_inf`` elementwise, the offset added to the base modulation
-  before the saturation (the ``u`` input of :mod:`ocp.closed_loop`). With
+  before the saturation (the ``u`` input of :mod:`ocp.model.closed_loop`). With
   ``rpb.window = 'tolerant'`` (:func:`tolerant_window`) ``u_t = sigma_t M_2 M_inf``:
   the paper gates only the REN's measured inputs, so any residual ``p_hat``
   that the internal model does not explain (a plant off the model, a healthy
@@ -39,7 +39,9 @@ per-unit base of each state.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
@@ -48,20 +50,20 @@ import torch
 import torch._functorch.config
 from torch import Tensor, nn
 
-from ocp.backends import NUMPY, TORCH
-from ocp.closed_loop import simulate, torch_rows
-from ocp.frames import rotation, sequences
-from ocp.loss import stage_loss, stage_terms
-from ocp.params import Config, ConfigError, ControllerParams, LossParams
-from ocp.per_unit import E_F, state_scale
-from ocp.pi_cascade import norm2
-from ocp.scenarios import Profile, disturbance
-from ocp.steady_state import initial_state
+from ocp.model.backends import NUMPY, TORCH
+from ocp.model.closed_loop import simulate, torch_rows
+from ocp.model.frames import rotation, sequences
+from ocp.model.loss import stage_loss, stage_terms
+from ocp.model.params import Config, ConfigError, ControllerParams, LossParams
+from ocp.model.per_unit import E_F, state_scale
+from ocp.model.pi_cascade import norm2
+from ocp.model.scenarios import Profile, disturbance
+from ocp.model.steady_state import initial_state
 
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "paper_window", "sequence_estimate",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "make_window", "PaperWindow", "TolerantWindow", "paper_window", "sequence_estimate",
            "tolerant_window", "RpbModel", "Batch", "compares_to_base", "base_reference",
            "make_batch", "WEIGHTS", "loss_weights", "Step", "make_step", "captured", "n_terms",
            "Rollout", "rollout"]
@@ -77,7 +79,7 @@ MLP_INPUTS = ("v_a", "v_b", "v_dc", "i_a", "i_b", "tau_l")
 
 
 def state_base(cfg: Config) -> np.ndarray:
-    """(10,) per-unit base of the residual ``p_hat = eta - hat``: :func:`ocp.per_unit.state_scale`
+    """(10,) per-unit base of the residual ``p_hat = eta - hat``: :func:`ocp.model.per_unit.state_scale`
     with ``e_f`` on ``v_ref``.
 
     The residual of ``e_f`` is exactly 0 at every step (its update reads ``v_dc`` and ``e_f``
@@ -99,8 +101,7 @@ def input_scale(cfg: Config, names: tuple[str, ...]) -> np.ndarray:
 
 
 def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """The rPB window ``sigma``, causal, per sample: :func:`paper_window` or :func:`tolerant_window`
-    (``rpb.window``).
+    """The rPB window ``sigma`` of a whole record, causal, per sample: :func:`make_window`'s filter run over it.
 
     Parameters
     ----------
@@ -110,88 +111,108 @@ def window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
     -------
     (..., T) float array of 0/1
     """
-    return tolerant_window(v_g, cfg) if cfg.rpb.window == "tolerant" else paper_window(v_g, cfg)
+    v_g = np.asarray(v_g, dtype=float)
+    f = make_window(cfg, v_g.shape[:-2])
+    return np.stack([f.update(v_g[..., t, :]) for t in range(v_g.shape[-2])], axis=-1)
 
 
-def paper_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """The window of the spec (the paper's).
+def make_window(cfg: Config, shape: tuple[int, ...] = ()) -> "PaperWindow | TolerantWindow":
+    """The window filter of ``rpb.window``, for measurements of batch shape ``shape``: :class:`PaperWindow` or
+    :class:`TolerantWindow`."""
+    return TolerantWindow(cfg, shape) if cfg.rpb.window == "tolerant" else PaperWindow(cfg, shape)
+
+
+class PaperWindow:
+    """The window of the spec (the paper's), one measurement at a time.
 
     ``sigma_t = 1`` where ``| |v_g,t| - V_g | > sigma_eps``; after that
     condition clears, ``sigma`` stays 1 until the next zero crossing of
     ``v_g_beta`` (a sign change between t-1 and t; sigma is 0 at that step)
-    and at most ``rpb.hold_max`` steps. ``sigma_t`` depends on ``v_g`` up to t.
-    Any departure from the preset's ``V_g`` opens it, a healthy grid a few per
-    cent off nominal included.
+    and at most ``rpb.hold_max`` steps. Any departure from the preset's ``V_g``
+    opens it, a healthy grid a few per cent off nominal included.
     """
-    v_g = np.asarray(v_g, dtype=float)
-    raw = np.abs(np.hypot(v_g[..., 0], v_g[..., 1]) - cfg.drive.V_g) > cfg.scenarios.sigma_eps
-    neg = v_g[..., 1] < 0.0
-    sigma = np.zeros(raw.shape, dtype=bool)
-    held = np.zeros(raw.shape[:-1], dtype=int)  # steps since the condition was last true
-    prev = np.zeros(raw.shape[:-1], dtype=bool)
-    for t in range(raw.shape[-1]):
-        cross = (neg[..., t] != neg[..., t - 1]) if t > 0 else np.zeros_like(prev)
-        held = np.where(raw[..., t], 0, held + 1)
-        now = raw[..., t] | (prev & ~cross & (held <= cfg.rpb.hold_max))
-        sigma[..., t] = now
-        prev = now
-    return sigma.astype(float)
+
+    def __init__(self, cfg: Config, shape: tuple[int, ...] = ()):
+        self.cfg = cfg
+        self._held = np.zeros(shape, dtype=int)  # steps since the condition was last true
+        self._prev = np.zeros(shape, dtype=bool)
+        self._neg: np.ndarray | None = None
+
+    def update(self, v: np.ndarray) -> np.ndarray:
+        """``sigma_t`` (shape,) 0/1 after the measurement ``v`` (shape + (2,)) V."""
+        raw = np.abs(np.hypot(v[..., 0], v[..., 1]) - self.cfg.drive.V_g) > self.cfg.scenarios.sigma_eps
+        neg = v[..., 1] < 0.0
+        cross = (neg != self._neg) if self._neg is not None else np.zeros_like(self._prev)
+        self._held = np.where(raw, 0, self._held + 1)
+        self._prev = raw | (self._prev & ~cross & (self._held <= self.cfg.rpb.hold_max))
+        self._neg = neg
+        return self._prev.astype(float)
 
 
-def sequence_estimate(v_g: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
-    """Causal positive- and negative-sequence magnitudes of the measured grid voltage, per unit of ``V_g``.
+class TolerantWindow:
+    """A window that tolerates normal grid operation, one measurement at a time.
 
-    Delayed-signal cancellation over a quarter of the model's grid period
-    (:func:`ocp.frames.sequences`). Before a quarter period of measurements
-    exists, the delayed sample is the present one rotated back by a quarter
-    period (a balanced history: all of ``v_g`` positive sequence).
+    A step is faulted where the positive sequence of ``v_g`` leaves
+    ``1 +- rpb.window_band``, where the negative sequence exceeds
+    ``rpb.window_neg``, or where the positive sequence changed by more than
+    ``rpb.window_jump`` since a quarter period before (all per unit of
+    ``V_g``). ``sigma_t = 1`` from a faulted step to ``rpb.window_hold`` steps
+    after the last one. A healthy grid some per cent off its nominal voltage
+    or frequency, or with a few per cent of 5th and 7th harmonic, keeps it shut.
 
-    Parameters
-    ----------
-    v_g : (..., T, 2) V
-
-    Returns
-    -------
-    (pos, neg), each (..., T)
+    The sequences are a delayed-signal cancellation over a quarter of the
+    model's grid period (:func:`ocp.model.frames.sequences`); before a quarter
+    period of measurements exists, the delayed sample is the present one
+    rotated back by a quarter period (a balanced history: all of ``v_g``
+    positive sequence). ``pos`` and ``neg`` hold the last magnitudes.
     """
-    v_g = np.asarray(v_g, dtype=float)
-    p = cfg.drive
-    q = max(1, int(round(p.steps_per_period / 4)))
-    back = rotation(-p.w_grid * p.h * q)
-    delayed = np.concatenate([v_g[..., :q, :] @ back.T, v_g[..., :-q, :]], axis=-2)[..., :v_g.shape[-2], :]
-    pos, neg = sequences(v_g, delayed)
-    return np.hypot(pos[..., 0], pos[..., 1]) / p.V_g, np.hypot(neg[..., 0], neg[..., 1]) / p.V_g
+
+    def __init__(self, cfg: Config, shape: tuple[int, ...] = ()):
+        p = cfg.drive
+        self.cfg = cfg
+        self.q = max(1, int(round(p.steps_per_period / 4)))
+        self._back = rotation(-p.w_grid * p.h * self.q)
+        self._v: deque[np.ndarray] = deque(maxlen=self.q)  # the last q samples, oldest first
+        self._pos: deque[np.ndarray] = deque(maxlen=self.q)
+        self._since = np.full(shape, cfg.rpb.window_hold + 1)  # steps since the last faulted step
+        self.pos = self.neg = np.zeros(shape)
+
+    def update(self, v: np.ndarray) -> np.ndarray:
+        """``sigma_t`` (shape,) 0/1 after the measurement ``v`` (shape + (2,)) V."""
+        r, V_g = self.cfg.rpb, self.cfg.drive.V_g
+        v = np.asarray(v, dtype=float)
+        full = len(self._v) == self.q
+        pos, neg = sequences(v, self._v[0] if full else v @ self._back.T)
+        self.pos, self.neg = np.hypot(pos[..., 0], pos[..., 1]) / V_g, np.hypot(neg[..., 0], neg[..., 1]) / V_g
+        jump = np.abs(self.pos - self._pos[0]) if full else np.zeros_like(self.pos)
+        self._v.append(v)
+        self._pos.append(self.pos)
+        raw = (np.abs(self.pos - 1.0) > r.window_band) | (self.neg > r.window_neg) | (jump > r.window_jump)
+        self._since = np.where(raw, 0, self._since + 1)
+        return (self._since <= r.window_hold).astype(float)
+
+
+def paper_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
+    """:class:`PaperWindow` over a record ``v_g`` (..., T, 2) V: (..., T) 0/1."""
+    return window(v_g, cfg.replace(rpb=dataclasses.replace(cfg.rpb, window="paper")))
 
 
 def tolerant_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """A window that tolerates normal grid operation.
+    """:class:`TolerantWindow` over a record ``v_g`` (..., T, 2) V: (..., T) 0/1."""
+    return window(v_g, cfg.replace(rpb=dataclasses.replace(cfg.rpb, window="tolerant")))
 
-    A step is faulted where the positive sequence of ``v_g``
-    (:func:`sequence_estimate`) leaves ``1 +- rpb.window_band``, where the
-    negative sequence exceeds ``rpb.window_neg``, or where the positive
-    sequence changed by more than ``rpb.window_jump`` since a quarter period
-    before (all per unit of ``V_g``). ``sigma_t = 1`` from a faulted step to
-    ``rpb.window_hold`` steps after the last one; it depends on ``v_g`` up to t.
-    A healthy grid some per cent off its nominal voltage or frequency, or with
-    a few per cent of 5th and 7th harmonic, keeps it shut.
 
-    Parameters
-    ----------
-    v_g : (..., T, 2) V
-
-    Returns
-    -------
-    (..., T) float array of 0/1
-    """
-    r = cfg.rpb
-    pos, neg = sequence_estimate(v_g, cfg)
-    q = max(1, int(round(cfg.drive.steps_per_period / 4)))
-    jump = np.zeros_like(pos)
-    jump[..., q:] = np.abs(pos[..., q:] - pos[..., :-q])
-    raw = (np.abs(pos - 1.0) > r.window_band) | (neg > r.window_neg) | (jump > r.window_jump)
-    steps = np.arange(raw.shape[-1])
-    last = np.maximum.accumulate(np.where(raw, steps, -(r.window_hold + 1)), axis=-1)
-    return (steps - last <= r.window_hold).astype(float)
+def sequence_estimate(v_g: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:
+    """The causal positive- and negative-sequence magnitudes of :class:`TolerantWindow` over a record ``v_g``
+    (..., T, 2) V, per unit of ``V_g``: (pos, neg), each (..., T)."""
+    v_g = np.asarray(v_g, dtype=float)
+    f = TolerantWindow(cfg, v_g.shape[:-2])
+    pos, neg = [], []
+    for t in range(v_g.shape[-2]):
+        f.update(v_g[..., t, :])
+        pos.append(f.pos)
+        neg.append(f.neg)
+    return np.stack(pos, axis=-1), np.stack(neg, axis=-1)
 
 
 class RpbModel(nn.Module):
@@ -276,7 +297,7 @@ def make_batch(cfg: Config, profiles: list[Profile], eta0: np.ndarray | None = N
     """Stack the profiles (same horizon) of a batch. float64.
 
     Every sample starts at ``eta0`` (10,), or, by default, in the steady state of its own load
-    (:func:`ocp.steady_state.initial_state`). When training compares with the cascade alone
+    (:func:`ocp.model.steady_state.initial_state`). When training compares with the cascade alone
     (:func:`compares_to_base`) the batch carries what it does (:func:`base_reference`).
     """
     p = cfg.drive

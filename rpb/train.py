@@ -1,5 +1,5 @@
 """BPTT training of rPB (``afe train``) on the paper's fault set or, with
-``scenarios.train_set = 'robust'``, on the robust one (:func:`ocp.scenarios.fault_set`).
+``scenarios.train_set = 'robust'``, on the robust one (:func:`ocp.model.scenarios.fault_set`).
 
 The run is a :class:`Trainer` stepped through its named steps (start or
 restore, then per epoch train, validate, record, save). One epoch is one pass over the training faults in mini-batches of
@@ -9,7 +9,7 @@ or, with ``train.lr_schedule = 'cosine'``, decays from it to ``train.lr_min``
 over the Adam steps of the ``train.epochs`` the run was started with
 (:func:`learning_rate`; epochs added by a resume beyond them run at
 ``lr_min``). The loss is the spec's, the mean
-over steps 1..T and samples (:mod:`ocp.loss`). After every epoch the
+over steps 1..T and samples (:mod:`ocp.model.loss`). After every epoch the
 controller is validated on the first ``train.n_val`` held-out faults (never
 on training faults) and the best one so far is written to ``best.safetensors``.
 Every ``train.checkpoint_every`` epochs and at the end the whole training
@@ -33,9 +33,9 @@ import torch
 from torch import Tensor
 from tqdm import tqdm
 
-from ocp.closed_loop import DivergedError
-from ocp.params import Config, ConfigError, config_hash
-from ocp.scenarios import fault_set
+from ocp.model.closed_loop import DivergedError
+from ocp.model.params import Config, ConfigError, config_hash
+from ocp.model.scenarios import fault_set
 
 from . import checkpoint
 from .distributed import SINGLE, Group, from_env, spawn

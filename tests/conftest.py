@@ -19,13 +19,13 @@ def _one_thread():
 
 @pytest.fixture(scope="session")
 def cfg():
-    from ocp.params import Config
+    from ocp.model.params import Config
 
     return Config()
 
 
 @pytest.fixture(scope="session")
 def eta0(cfg):
-    from ocp.steady_state import operating_point
+    from ocp.model.steady_state import operating_point
 
     return operating_point(cfg)

@@ -13,7 +13,7 @@ from safetensors.torch import load_file, save_file
 
 import rpb.train as train_mod
 from afe.cli import main
-from ocp.params import Config
+from ocp.model.params import Config
 from rpb import checkpoint
 from rpb.imc import RpbModel
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-import ocp.bounds
+import ocp.optimal.bounds
 from afe.cli import main
 
 ARGS = ["bounds", "--profile", "phase_c:100:300:1", "--profile", "symmetric:100:260:0.5", "--steps", "400",
@@ -29,7 +29,7 @@ def test_bounds_cli_prints_writes_and_reuses_its_cache(tmp_path: Path, capsys: p
     # a second run solves nothing (the results are cached per fault) and rewrites the summary
     # without --force: it is derived from the cache entries
     summary.write_text("stale")
-    monkeypatch.setattr(ocp.bounds, "solve_bound", lambda *a, **k: pytest.fail("solved again"))
+    monkeypatch.setattr(ocp.optimal.bounds, "solve_bound", lambda *a, **k: pytest.fail("solved again"))
     assert main([*ARGS, "--out", str(tmp_path)]) == 0
     again = json.loads(capsys.readouterr().out)
     assert again["bounds"] == printed["bounds"]

@@ -13,9 +13,12 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ocp import codegen, steady_state, stored
-from ocp.mpc_rti import mpc_rti_rollout
-from ocp.scenarios import phase_drop
+from ocp.runtime import codegen, stored
+
+from ocp.model import steady_state
+from ocp.control import driver
+from ocp.control.mpc_rti import Rti
+from ocp.model.scenarios import phase_drop
 
 pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")
 
@@ -125,8 +128,8 @@ def test_a_cache_folder_that_cannot_be_written_gives_the_python_path_with_one_no
     stored.note.cache_clear()  # each note is printed once per process
     capfd.readouterr()
     assert codegen.compile_function(_f(30.0)) is None
-    c = cfg.replace(rti=dataclasses.replace(cfg.rti, python_steps=9))  # a configuration not built before
-    tr = mpc_rti_rollout(c, phase_drop(60, 10, 50, 1.0), eta0, oracle=False)
+    c = cfg.replace(rti=dataclasses.replace(cfg.rti, u_weight=1.02 * cfg.rti.u_weight))  # not built before
+    tr = driver.run(Rti(c, False), c, phase_drop(60, 10, 50, 1.0), eta0)
     assert not bool(tr["c_path"])
     steady_state._operating_point.cache_clear()
     assert np.array_equal(steady_state.operating_point(cfg), eta0)

@@ -6,10 +6,10 @@ import dataclasses
 
 import pytest
 
-from compare.claims import CLAIMS, Evidence, check
-from compare.never_worse import Worst
-from ocp.params import Config
-from ocp import scenarios
+from compare.report.claims import CLAIMS, Evidence, check
+from compare.report.never_worse import Worst
+from ocp.model.params import Config
+from ocp.model import scenarios
 
 CFG = Config()
 P = CFG.drive
@@ -124,8 +124,10 @@ def test_a_claim_without_its_evidence_is_not_measured(field: str) -> None:
 def _timed_records(**nmpc_times: float) -> list[dict]:
     """Synthetic records of test_first (base, rPB, the real-time NMPC with ``nmpc_times``) and one more
     scenario where the NMPC is sane."""
-    from compare.claims import REALTIME_SCENARIO, paper_controller, realtime_nmpc
-    from compare.controllers import reference
+    from compare.report.claims import paper_controller
+    from compare.run.controllers import realtime_nmpc
+    from compare.run.scenarios import REALTIME_SCENARIO
+    from compare.run.controllers import reference
 
     ok = {"v_dc_min": 4950.0, "time_above_i_max": 0.0, "solver_failures": 0}
     return [{"controller": c, "scenario": s, "metrics": {**ok, **(nmpc_times if c == realtime_nmpc() else {})}}
@@ -135,7 +137,7 @@ def _timed_records(**nmpc_times: float) -> list[dict]:
 
 def test_the_realtime_claim_reads_the_c_timing_program_not_the_suites_timing() -> None:
     """The suite's ctypes p95 is above h (noise of the other worker), the C program's below: the program's counts."""
-    from compare.claims import _realtime
+    from compare.report.claims import _realtime
 
     suite = {"step_time_c_p95": 1.5 * P.h, "step_time_c_median": 1.2 * P.h}
     program = {"step_time_c_program_p95": 0.6 * P.h, "step_time_c_program_median": 0.4 * P.h}
@@ -150,9 +152,11 @@ def test_the_realtime_claim_reads_the_c_timing_program_not_the_suites_timing() -
 
 
 def test_the_suite_asks_for_the_c_program_timing_of_the_realtime_nmpc_on_its_scenario_only() -> None:
-    from compare.claims import REALTIME_SCENARIO, paper_controller, realtime_nmpc
-    from compare.scenarios import family
-    from compare.suite import Task, _task_options
+    from compare.report.claims import paper_controller
+    from compare.run.controllers import realtime_nmpc
+    from compare.run.scenarios import REALTIME_SCENARIO
+    from compare.run.scenarios import family
+    from compare.run.suite import Task, _task_options
 
     first, other = family(CFG, REALTIME_SCENARIO)[0], family(CFG, "symmetric")[0]
     assert _task_options(Task(realtime_nmpc(), first), {"path": "c"}) == {"path": "c", "time_program": True}

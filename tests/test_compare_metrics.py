@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from compare.metrics import (amplitude_spectrum, current_spectrum, harmonic_content, residual, scenario_metrics,
+from compare.run.metrics import (amplitude_spectrum, current_spectrum, harmonic_content, residual, scenario_metrics,
                              slice_trajectory)
-from ocp.closed_loop import SIGNALS
-from ocp.metrics import trajectory_metrics
-from ocp.params import Config
+from ocp.model.closed_loop import SIGNALS
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.params import Config
 
 CFG = Config()
 P = CFG.drive
@@ -107,7 +107,7 @@ def test_residual_against_base() -> None:
 
 
 def test_step_time_summary() -> None:
-    from ocp.metrics import step_time_summary
+    from ocp.model.metrics import step_time_summary
 
     st = np.full(100, 50e-6)
     st[-5:] = 1e-3

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compare.controllers import runner
-from compare.scenarios import family
-from ocp.closed_loop import simulate
-from ocp.metrics import trajectory_metrics
-from ocp.scenarios import disturbance
-from ocp.steady_state import operating_point
+from compare.run.controllers import runner
+from compare.run.scenarios import family
+from ocp.model.closed_loop import simulate
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.scenarios import disturbance
+from ocp.model.steady_state import operating_point
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from compare import claims, never_worse
+from compare.report import claims, never_worse
 
 
 def _rec(controller: str, scenario: str, family: str, **m: float) -> dict:
@@ -59,7 +59,7 @@ def test_a_plug_in_on_another_cascade_is_compared_with_both(monkeypatch) -> None
     when the plug-in is worse than neither."""
     from dataclasses import replace
 
-    from compare import controllers as registry
+    from compare.run import controllers as registry
 
     monkeypatch.setitem(registry.REGISTRY, "rpb-robust", replace(registry.get("rpb-robust"), plugs_into="pi-tuned-ff"))
     recs = [_rec("base", "a1", "fa"), _rec("pi-tuned-ff", "a1", "fa", v_dc_min=4900.0, i_g_max=2100.0),

@@ -12,27 +12,38 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from compare import controllers as registry
-from compare import figures
-from compare.plan import parse_options
-from compare.suite import run_key
-from ocp.closed_loop import simulate
-from ocp.params import ConfigError, load_config
-from ocp.scenarios import disturbance
+from compare.run import controllers as registry
+from compare.report import figures
+from compare.report.plan import parse_options
+from compare.run.suite import run_key
+from ocp.model.params import ConfigError, load_config
 
 SHORT = "[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n"
 
 
-def run_zero(cfg, profile, eta0, *, plant_cfg=None, **_: Any) -> dict[str, np.ndarray]:
-    """A controller that never acts: ``u = 0`` passed explicitly to the closed loop."""
-    plant = plant_cfg or cfg
-    d = disturbance(profile, plant.drive)
-    return simulate(plant, eta0, d, np.zeros((d.shape[0], 2)))
+class Zero:
+    """A controller that never acts: ``u = 0`` (what adding a controller takes: this class and one record)."""
+
+    cascade = None
+    in_c = False
+
+    def reset(self, eta0, profile, plant) -> None:
+        pass
+
+    def step(self, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return np.zeros(2)
+
+    def record(self) -> dict[str, np.ndarray]:
+        return {}
+
+
+def make_zero(cfg, **_: Any) -> Zero:
+    return Zero()
 
 
 def test_a_registered_controller_runs_through_the_suite_and_the_report(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    zero = registry.Controller("zero", f"{__name__}:run_zero", "never acts", (("color", "tab:purple"),),
+    zero = registry.Controller("zero", f"{__name__}:make_zero", "never acts", (("color", "tab:purple"),),
                                depends=("tests/test_compare_registry.py",), kind="plug-in")
     monkeypatch.setitem(registry.REGISTRY, "zero", zero)
     seen: dict[str, list[str]] = {}
@@ -55,7 +66,8 @@ def test_a_registered_controller_runs_through_the_suite_and_the_report(
     by = {(r["controller"], r["scenario"]): r for r in rows}
     scenarios = {r["scenario"] for r in rows}
     assert scenarios == {"heldout_000", "heldout_001", "test_first", "mismatch_C-20"}
-    metrics = [k for k in rows[0] if k not in ("controller", "scenario", "family", "wall_s")]
+    # every metric but the timing of the two controllers' steps
+    metrics = [k for k in rows[0] if k not in ("controller", "scenario", "family", "wall_s") and not k.startswith("step_time")]
     for s in scenarios:
         for k in metrics:
             b, z = by[("base", s)][k], by[("zero", s)][k]
@@ -153,6 +165,6 @@ def test_the_packages_do_not_import_the_command_line_tool() -> None:
     out = subprocess.run(["git", "grep", "-n", "-E", r"import afe|from afe", "--", "ocp", "rpb", "compare"],
                          cwd=root, capture_output=True, text=True)
     assert out.stdout == ""
-    code = "import sys, compare.suite, compare.report, rpb.export, ocp.bounds; print('afe' in sys.modules)"
+    code = "import sys, compare.run.suite, compare.report.document, rpb.export, ocp.optimal.bounds; print('afe' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
                           check=True).stdout.strip() == "False"

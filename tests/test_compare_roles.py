@@ -11,11 +11,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from compare import claims, never_worse
-from compare import controllers as registry
-from ocp.closed_loop import simulate
-from ocp import scenarios
-from ocp.scenarios import disturbance
+from compare.report import claims, never_worse
+from compare.run import controllers as registry
+from ocp.model.closed_loop import simulate
+from ocp.model import scenarios
+from ocp.model.scenarios import disturbance
 
 PREFIX = "renamed-"
 #: (scenario, family) of the synthetic records
@@ -64,8 +64,8 @@ def _outputs(cfg, eta0) -> dict[str, object]:
 
 
 def _renamed(c: registry.Controller) -> registry.Controller:
-    runner = c.runner if c.kind == "bound" else f"renamed_{c.name.replace('-', '_')}:run"
-    return dataclasses.replace(c, name=PREFIX + c.name, runner=runner,
+    make = c.make if c.kind == "bound" else f"renamed_{c.name.replace('-', '_')}:make"
+    return dataclasses.replace(c, name=PREFIX + c.name, make=make,
                                plugs_into=PREFIX + c.plugs_into if c.plugs_into else "")
 
 

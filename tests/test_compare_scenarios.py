@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from compare.scenarios import FAMILIES, FIRST_FAULT_RECOVERY, family, select
-from ocp.params import Config, ConfigError
-from ocp import scenarios as ocp_scenarios
+from compare.run.scenarios import FAMILIES, FIRST_FAULT_RECOVERY, family, select
+from ocp.model.params import Config, ConfigError
+from ocp.model import scenarios as ocp_scenarios
 
 CFG = Config()
 

@@ -10,14 +10,16 @@ from typing import Any
 import numpy as np
 import pytest
 
+from ocp.model.metrics import untimed
+
 from afe.cli import main
-from compare.controllers import runner as get_runner
-from compare.scenarios import select
-from compare.controllers import availability
-from compare.suite import RunFolder, Task, run_key, run_suite
-from ocp.metrics import trajectory_metrics
-from ocp.params import load_config
-from ocp.steady_state import operating_point
+from compare.run.controllers import runner as get_runner
+from compare.run.scenarios import select
+from compare.run.controllers import availability
+from compare.run.suite import RunFolder, Task, run_key, run_suite
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.params import load_config
+from ocp.model.steady_state import operating_point
 
 #: three short faults: 200-279 steps of phase C in 400-step horizons
 SHORT = "[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n"
@@ -113,7 +115,7 @@ def test_process_pool_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) ->
     pooled = run_suite(cfg, tasks, RunFolder(tmp_path / "b", "k"), workers=2, progress=False)
     for a, b in zip(serial, pooled):
         assert a["scenario"] == b["scenario"]
-        np.testing.assert_equal(a["metrics"], b["metrics"])
+        np.testing.assert_equal(untimed(a["metrics"]), untimed(b["metrics"]))
 
 
 def test_dask_scheduler_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) -> None:
@@ -126,12 +128,12 @@ def test_dask_scheduler_gives_the_same_numbers(tmp_path: Path, short_cfg: Path) 
         on_dask = run_suite(cfg, tasks, RunFolder(tmp_path / "b", "k"), scheduler=cluster.scheduler_address,
                             progress=False)
     for a, b in zip(serial, on_dask):
-        np.testing.assert_equal(a["metrics"], b["metrics"])
+        np.testing.assert_equal(untimed(a["metrics"]), untimed(b["metrics"]))
 
 
 def test_ocp_bound_in_the_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     if availability()["ocp"] != "ok":
-        pytest.skip("ocp.bounds is not available yet")
+        pytest.skip("ocp.optimal.bounds is not available yet")
     monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))   # bounds are cached there
     cfg_path = tmp_path / "tiny.toml"
     cfg_path.write_text("[scenarios]\nfault_start = 40\nfault_length = 120\nfault_jitter = 10\nhorizon = 240\n")
@@ -147,25 +149,41 @@ def test_ocp_bound_in_the_suite(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
     assert "## Cost over the OCP bound" in (out / "report.md").read_text()
 
 
-def run_planted(cfg, profile, eta0, *, plant_cfg=None, **_):
-    """A 'controller' whose u is the OCP optimum of the default solver settings (it beats a poor bound)."""
-    from ocp.bounds import load_trajectory, solve_bound
-    from ocp.closed_loop import simulate
-    from ocp.scenarios import disturbance
+class Planted:
+    """A 'controller' that plays the OCP optimum of the default solver settings (it beats a poor bound)."""
 
-    rec, arrays = solve_bound(cfg.replace(ocp=type(cfg.ocp)()), profile)
-    return simulate(cfg, eta0, disturbance(profile, cfg.drive), arrays["u"])
+    cascade = None
+    in_c = False
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def reset(self, eta0, profile, plant) -> None:
+        from ocp.optimal.bounds import solve_bound
+
+        self._u, self._t = solve_bound(self.cfg.replace(ocp=type(self.cfg.ocp)()), profile)[1]["u"], 0
+
+    def step(self, eta, d):
+        self._t += 1
+        return self._u[self._t - 1]
+
+    def record(self):
+        return {}
+
+
+def make_planted(cfg, **_):
+    return Planted(cfg)
 
 
 def test_suite_resolves_a_beaten_bound_and_bounds_mismatch_on_its_plant(tmp_path: Path,
                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
-    from compare import controllers as registry
-    from compare.report import write_report
-    from ocp.scenarios import test_profile
+    from compare.run import controllers as registry
+    from compare.report.document import write_report
+    from ocp.model.scenarios import test_profile
 
     monkeypatch.setenv("AFE_CACHE_DIR", str(tmp_path / "cache"))
     monkeypatch.setitem(registry.REGISTRY, "planted",
-                        registry.Controller("planted", f"{__name__}:run_planted", "planted optimum",
+                        registry.Controller("planted", f"{__name__}:make_planted", "planted optimum",
                                             kind="nmpc", causal=False))
     cfg = load_config_text(tmp_path, "[scenarios]\nfault_start = 40\nfault_length = 120\nfault_jitter = 10\n"
                                      "horizon = 240\n[ocp]\nmax_iter = 3\n")  # a poor bound: 3 iterations

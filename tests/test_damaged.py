@@ -6,11 +6,13 @@ import re
 import numpy as np
 import pytest
 
-from compare.scenarios import family
-from compare.suite import RunFolder, Task, run_suite
-from ocp import steady_state
-from ocp.bounds import bound_profiles, load_trajectory
-from ocp.scenarios import phase_drop
+from ocp.model.metrics import untimed
+
+from compare.run.scenarios import family
+from compare.run.suite import RunFolder, Task, run_suite
+from ocp.model import steady_state
+from ocp.optimal.bounds import bound_profiles, load_trajectory
+from ocp.model.scenarios import phase_drop
 
 FAULT = phase_drop(240, 40, 200, 1.0)  # the fault of tests/test_ocp_bounds.py (its NLP is built once)
 
@@ -86,7 +88,7 @@ def test_damaged_run_folder_files_are_named_and_recomputed(cfg, tmp_path, capsys
         rec, = run_suite(cfg, [task], folder, progress=False)
         err = capsys.readouterr().err
         assert "is damaged" in err and str(named) in err, what
-        assert rec["metrics"] == first["metrics"], what
+        assert untimed(rec["metrics"]) == untimed(first["metrics"]), what
         assert folder.trajectory(task)["eta"].shape == (sc.profile.steps + 1, 10)
     assert RunFolder(tmp_path, "k").done(task)
 

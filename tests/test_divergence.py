@@ -9,15 +9,15 @@ import torch
 
 from afe.cli import main
 from afe.common import print_json
-from compare.report import _family_summary, _figures, _headline, _spectrum_table
-from compare.scenarios import family
-from compare.suite import Task, _guarded_task, _runner_path
-from ocp.closed_loop import DivergedError, simulate
-from ocp.jsonio import dumps
-from ocp.metrics import trajectory_metrics
-from ocp.params import ENVELOPE, Config, ConfigError, ControllerParams, DriveParams
-from ocp.scenarios import disturbance, parse_profile, phase_drop
-from ocp.steady_state import operating_point
+from compare.report.document import _family_summary, _figures, _headline, _spectrum_table
+from compare.run.scenarios import family
+from compare.run.suite import Task, _guarded_task, _runner_path
+from ocp.model.closed_loop import DivergedError, simulate
+from ocp.runtime.jsonio import dumps
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.params import ENVELOPE, Config, ConfigError, ControllerParams, DriveParams
+from ocp.model.scenarios import disturbance, parse_profile, phase_drop
+from ocp.model.steady_state import operating_point
 
 
 def _strict(text: str):

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from ocp.backends import NUMPY
-from ocp.closed_loop import closed_loop_function, signals_function, simulate, step, torch_signals, torch_step
-from ocp.scenarios import disturbance
-from ocp.scenarios import test_profile as paper_profile
+from ocp.model.backends import NUMPY
+from ocp.model.closed_loop import closed_loop_function, signals_function, simulate, step, torch_signals, torch_step
+from ocp.model.scenarios import disturbance
+from ocp.model.scenarios import test_profile as paper_profile
 
 
 def _rel_err(a: np.ndarray, ref: np.ndarray) -> np.ndarray:

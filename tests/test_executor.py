@@ -1,4 +1,4 @@
-"""ocp.executor: interrupts, worker processes that die with their parent, a failing Dask cluster.
+"""ocp.runtime.executor: interrupts, worker processes that die with their parent, a failing Dask cluster.
 
 The Dask tests start a real scheduler and ``dask worker --nthreads 1 --no-nanny`` processes and kill a
 worker by its process id (marked ``dask``).
@@ -18,8 +18,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ocp.executor import ExecutorError, Lost, interrupt_guard, run_tasks
-from ocp.nlp import _Solver
+from ocp.runtime.executor import ExecutorError, Lost, interrupt_guard, run_tasks
+from ocp.optimal.nlp import _Solver
 
 ROOT = Path(__file__).resolve().parent.parent
 DASK = Path(sys.executable).with_name("dask")
@@ -84,7 +84,7 @@ class _Poke(ca.Callback):
 
 def test_ctrl_c_in_ipopt_is_an_interrupt_not_a_result():
     # Ipopt catches the KeyboardInterrupt and returns User_Requested_Stop / NonIpopt_Exception_Thrown: the solve
-    # would pass for a failed one and be cached (ocp.bounds) or the MPC would go on
+    # would pass for a failed one and be cached (ocp.optimal.bounds) or the MPC would go on
     x = ca.SX.sym("x", 2)
     poke = _Poke(2)
     solver = ca.nlpsol("rosenbrock", "ipopt", {"x": x, "f": (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2},
@@ -113,7 +113,7 @@ def test_interrupt_guard_reraises_a_swallowed_interrupt():
 _POOL_SCRIPT = textwrap.dedent("""
     import sys, time
     from contextlib import closing
-    from ocp.executor import run_tasks
+    from ocp.runtime.executor import run_tasks
     print("started", flush=True)
     try:
         with closing(run_tasks(time.sleep, [(0.0,)] + [(60.0,)] * 3, workers=2)) as results:

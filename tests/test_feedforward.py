@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from ocp.backends import NUMPY
-from ocp.closed_loop import SIGNALS, closed_loop_function, signals_function, simulate, step, torch_signals
-from ocp.params import Config, load_config
-from ocp.scenarios import disturbance, phase_drop
-from ocp.steady_state import operating_point
+from ocp.model.backends import NUMPY
+from ocp.model.closed_loop import SIGNALS, closed_loop_function, signals_function, simulate, step, torch_signals
+from ocp.model.params import Config, load_config
+from ocp.model.scenarios import disturbance, phase_drop
+from ocp.model.steady_state import operating_point
 
 STEPS = 700  # the fault starts at 300: 400 steps of it
 
@@ -96,7 +96,7 @@ def test_linearisation_carries_the_feedforward(cfg, tmp_path, capsys):
     import warnings
 
     from afe.cli import main
-    from ocp.tuning import analyse
+    from ocp.analysis.tuning import analyse
 
     on = cfg.replace(controller=replace(cfg.controller, K_ff=1.0))
     with warnings.catch_warnings():

@@ -4,9 +4,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from ocp.grid_predictor import (SequenceEstimator, held_sequences, predict, predicted_step, prediction_errors,
+from ocp.control.grid_predictor import (SequenceEstimator, held_sequences, predict, predicted_step, prediction_errors,
                                 sequence_estimates)
-from ocp.scenarios import Fault, Profile, disturbance, phase_drop
+from ocp.model.scenarios import Fault, Profile, disturbance, phase_drop
 
 N = 40
 
@@ -73,8 +73,8 @@ def test_bad_settings_are_refused(cfg):
 def test_the_report_table_puts_the_predictor_below_the_held_vector(cfg):
     """The report's table (from the scenarios' disturbances alone): on an unbalanced family the sequences'
     error is far below the held vector's, inside the fault exact; on the symmetric family both are exact there."""
-    from compare.report import _prediction_table
-    from compare.scenarios import family
+    from compare.report.document import _prediction_table
+    from compare.run.scenarios import family
 
     recs = [{"scenario": sc.name, "family": fam} for fam in ("two_phase", "symmetric") for sc in family(cfg, fam)[:2]]
     rows = {line.split("|")[1].strip(): [float(x) for x in line.split("|")[3:9]]

@@ -1,17 +1,17 @@
-"""OCP bounds (ocp.nlp, ocp.bounds): optimality at rest, replay gap, failures, Dask, cache, resume."""
+"""OCP bounds (ocp.optimal.nlp, ocp.optimal.bounds): optimality at rest, replay gap, failures, Dask, cache, resume."""
 
 import json
 
 import numpy as np
 import pytest
 
-from ocp import bounds
-from ocp.bounds import bound_key, bound_profiles, load_trajectory
-from ocp.closed_loop import simulate
-from ocp.metrics import trajectory_metrics
-from ocp.nlp import build_nlp
-from ocp.params import Config, LossParams, OcpParams
-from ocp.scenarios import Fault, Profile, balanced, disturbance, phase_drop
+from ocp.optimal import bounds
+from ocp.optimal.bounds import bound_key, bound_profiles, load_trajectory
+from ocp.model.closed_loop import simulate
+from ocp.model.metrics import trajectory_metrics
+from ocp.optimal.nlp import build_nlp
+from ocp.model.params import Config, LossParams, OcpParams
+from ocp.model.scenarios import Fault, Profile, balanced, disturbance, phase_drop
 
 STEPS = 240
 FAULT = phase_drop(STEPS, 40, 200, 1.0)
@@ -199,7 +199,7 @@ def test_full_test_profile_bound(cfg, tmp_path):
     Stated tolerance of the replay against the NLP trajectory: 2 V in v_dc, 2 A in i_g, and the
     replayed cost equal to the NLP's to 1e-8 (absolute; both are ~1e-9 against the base's 0.75).
     """
-    from ocp.scenarios import test_profile
+    from ocp.model.scenarios import test_profile
 
     rec, = bound_profiles(cfg, [test_profile(cfg)], workers=1, cache=tmp_path, progress=False)
     assert rec["success"], rec["status"]

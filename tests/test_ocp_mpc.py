@@ -1,13 +1,13 @@
-"""NMPC (ocp.mpc): causal and oracle under a phase loss, nominal operation, timing."""
+"""NMPC (ocp.control.mpc): causal and oracle under a phase loss, nominal operation, timing."""
 
 import numpy as np
 import pytest
 
-from compare.controllers import runner as get_runner
-from ocp.closed_loop import simulate
-from ocp.metrics import trajectory_metrics
-from ocp.params import Config, MpcParams
-from ocp.scenarios import balanced, disturbance, phase_drop
+from compare.run.controllers import runner as get_runner
+from ocp.model.closed_loop import simulate
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.params import Config, MpcParams
+from ocp.model.scenarios import balanced, disturbance, phase_drop
 
 STEPS = 160
 
@@ -50,7 +50,7 @@ def test_no_fault_mpc_is_the_base(name, mpc_cfg, eta0):
 
 def test_the_causal_mpc_comes_near_the_oracle_and_beats_the_base(mpc_cfg, phase_loss):
     base, causal, oracle = (trajectory_metrics(phase_loss[k], mpc_cfg) for k in ("base", "mpc", "mpc-oracle"))
-    # the causal prediction (ocp.grid_predictor) knows the unbalanced grid from the second step of the fault
+    # the causal prediction (ocp.control.grid_predictor) knows the unbalanced grid from the second step of the fault
     # on: the causal NMPC is within a few times the oracle's cost, both far below the base's
     assert max(oracle["cost"], causal["cost"]) < 1e-3 * base["cost"]
     assert causal["cost"] < 10.0 * oracle["cost"]

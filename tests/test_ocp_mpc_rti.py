@@ -5,13 +5,19 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ocp import codegen
-from ocp.metrics import trajectory_metrics
-from ocp.mpc_rti import mpc_rti_rollout, rti_controller
-from ocp.params import ConfigError, RtiParams
-from ocp.scenarios import phase_drop
+from ocp.runtime import codegen
+from ocp.model.metrics import trajectory_metrics
+from ocp.control import driver
+from ocp.control.mpc_rti import Rti, rti_functions
+from ocp.model.params import ConfigError, RtiParams
+from ocp.model.scenarios import phase_drop
 
 needs_cc = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler: the Python path runs instead")
+
+
+def mpc_rti_rollout(cfg, profile, eta0, *, oracle, path="auto", plant_cfg=None, time_program=False):
+    """The RTI NMPC in closed loop through the driver."""
+    return driver.run(Rti(cfg, oracle, path=path), cfg, profile, eta0, plant_cfg=plant_cfg, time_program=time_program)
 
 
 def test_rti_settings_are_checked():
@@ -31,44 +37,36 @@ def test_c_and_python_paths_give_the_same_u_over_a_fault(cfg, eta0, oracle):
     assert np.abs(c["u"]).max() > 0.05  # it acts
     assert np.abs(c["u"] - py["u"]).max() <= 1e-9
     assert np.array_equal(c["solver_success"], py["solver_success"]) and c["solver_success"].mean() > 0.99
-    assert c["step_time_py"].shape == (cfg.rti.python_steps,)
 
 
 @needs_cc
-def test_timing_replays_leave_the_run_alone_and_only_lower_the_step_times(cfg, eta0, monkeypatch):
-    """``rti.timing_replays``: the same trajectory bit for bit (each replayed step gives the loop's u, else the
-    run raises); each step's time is the least of its timings, so a replay that is slower changes nothing."""
-    from ocp import mpc_rti
+def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_shorter(cfg, eta0):
+    """Feedback then preparation (two compiled functions) give the whole step's ``u`` and memory bit for bit
+    (``rti_step``, the function the C program times); the driver times the feedback phase (the latency) apart,
+    below the whole step."""
+    prof = phase_drop(300, 100, 250, 0.8)
+    ctl = Rti(cfg, False, path="c")
+    tr = driver.run(ctl, cfg, prof, eta0)
+    from ocp.runtime.codegen import CFunction
 
-    prof = phase_drop(200, 50, 150, 0.8)
-    none = cfg.replace(rti=dataclasses.replace(cfg.rti, timing_replays=0))
-    plain = mpc_rti_rollout(none, prof, eta0, oracle=False, path="c")
-    real = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")  # replays that check u at every step
-    assert np.array_equal(plain["u"], real["u"]) and np.all(real["step_time"] > 0)
-    slow = np.full(prof.steps, 1.0)
-    monkeypatch.setattr(mpc_rti, "_c_replay", lambda *a: slow)
-    replayed = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")
-    assert np.array_equal(plain["u"], replayed["u"]) and np.array_equal(plain["eta"], replayed["eta"])
-    assert np.all(replayed["step_time"] < 1.0)  # the loop's own timings, not the slow replays'
-    fast = np.full(prof.steps, 1e-9)
-    monkeypatch.setattr(mpc_rti, "_c_replay", lambda *a: fast)
-    assert np.all(mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")["step_time"] == 1e-9)
-
-
-@needs_cc
-def test_the_feedback_phase_alone_gives_the_same_u_in_less_time(cfg, eta0):
-    """``step_time_feedback``: the latency (the QP at the new measurement, no preparation), replayed in C on the
-    loop's inputs (each replay must give the loop's u bit for bit, else the run raises): below the whole step."""
-    tr = mpc_rti_rollout(cfg, phase_drop(300, 100, 250, 0.8), eta0, oracle=False, path="c")
-    fb, whole = tr["step_time_feedback"], tr["step_time_c"]
-    assert fb.shape == whole.shape and np.all(fb > 0)
-    assert np.median(fb) < 0.8 * np.median(whole)
+    whole = CFunction(ctl.fns.step, ctl.fns.compiled["rti_step"])
+    p = ctl.program()
+    whole.inputs[0][:], whole.inputs[1][:], whole.inputs[2][:] = p["first"]
+    for t in range(prof.steps):
+        if t:
+            whole.inputs[0][:], whole.inputs[1][:] = p["inputs"][t - 1]
+        whole()
+        assert np.array_equal(whole.outputs[0], tr["u"][t]), t
+        whole.swap(2, 1)
+    fb, step = tr["step_time_feedback"], tr["step_time_c"]
+    assert fb.shape == step.shape and np.all(fb > 0)
+    assert np.median(fb) < 0.8 * np.median(step)
 
 
 @needs_cc
 def test_the_c_program_times_the_whole_step_without_changing_the_run(cfg, eta0):
     """``time_program``: the whole step timed in a C program without Python on the loop's inputs (memory carried
-    from call to call): the same trajectory bit for bit, one time per step, above the feedback phase alone."""
+    from call to call): the same trajectory bit for bit, one time per step, below the step timed from Python."""
     prof = phase_drop(300, 100, 250, 0.8)
     plain = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")
     tr = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c", time_program=True)
@@ -76,7 +74,8 @@ def test_the_c_program_times_the_whole_step_without_changing_the_run(cfg, eta0):
     assert np.array_equal(plain["u"], tr["u"]) and np.array_equal(plain["eta"], tr["eta"])
     prog = tr["step_time_c_program"]
     assert prog.shape == (prof.steps,) and np.all(prog > 0)
-    assert np.median(tr["step_time_feedback"]) < 0.8 * np.median(prog)
+    assert np.median(prog) < np.median(tr["step_time"])  # no Python around the call
+    assert np.median(tr["step_time_feedback"]) < np.median(tr["step_time"])
 
 
 def test_generated_c_has_no_machine_specific_flags():
@@ -87,7 +86,7 @@ def test_generated_c_has_no_machine_specific_flags():
 
 
 def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
-    ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
+    ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
     d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])  # the sequence estimate of a balanced grid
     mem = ctl.init(eta0, d)
     u, _, ok = ctl.step(eta0, d, mem)
@@ -110,7 +109,7 @@ def test_the_fallback_holds_until_the_current_is_below_trust_release(cfg, eta0):
     mid[2] = 0.5 * (1.0 + cfg.rti.trust_i) * cfg.drive.i_max  # above trust_release = 1, below trust_i
     held = []
     for release in (cfg.rti.trust_i, 1.0):
-        ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False, trust_release=release)), False)
+        ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False, trust_release=release)), False)
         _, mem, ok = ctl.step(far, d, ctl.init(eta0, d))
         assert float(ok[0]) == 0.0
         u, _, ok = ctl.step(mid, d, mem)
@@ -121,7 +120,7 @@ def test_the_fallback_holds_until_the_current_is_below_trust_release(cfg, eta0):
 @needs_cc
 def test_first_fault_of_the_test_profile(cfg, eta0):
     """The acceptance figures of quality (not of time): v_dc >= 4930 V, |i_g| > i_max at most 14 ms."""
-    from compare.scenarios import family
+    from compare.run.scenarios import family
 
     sc = family(cfg, "test_first")[0]
     tr = mpc_rti_rollout(cfg, sc.profile, eta0, oracle=False)
@@ -133,7 +132,7 @@ def test_first_fault_of_the_test_profile(cfg, eta0):
 
 def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
     monkeypatch.setattr(codegen, "compiler", lambda: None)
-    c = cfg.replace(rti=dataclasses.replace(cfg.rti, python_steps=7))  # a configuration not built before
+    c = cfg.replace(rti=dataclasses.replace(cfg.rti, u_weight=1.01 * cfg.rti.u_weight))  # not built before
     tr = mpc_rti_rollout(c, phase_drop(60, 10, 50, 1.0), eta0, oracle=False)
     assert not bool(tr["c_path"]) and "step_time_c" not in tr and tr["step_time"].shape == (60,)
 
@@ -143,7 +142,7 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
     d = np.array([0.0, 0.4 * cfg.drive.V_g, 0.0, 0.0, 0.0])  # a deep symmetric sag: the QP has work to do
     us = []
     for solver in ("daqp", "hpipm"):
-        ctl = rti_controller(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False)), False)
+        ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False)), False)
         u, _, ok = ctl.step(eta0, d, ctl.init(eta0, d))
         assert float(ok[0]) == 1.0
         us.append(np.asarray(u).ravel())
@@ -158,8 +157,8 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
                    "objective) and the steps after the fault clears diverge (README, 'Controllers')")
 def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
-    from compare.scenarios import family
-    from ocp.steady_state import initial_state
+    from compare.run.scenarios import family
+    from ocp.model.steady_state import initial_state
 
     sc = [s for s in family(cfg, "partial_load") if s.name == "partial_load_0.30_1.00"][0]
     tr = mpc_rti_rollout(cfg, sc.profile, initial_state(cfg, sc.profile), oracle=False)
@@ -172,10 +171,10 @@ def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
 def test_the_terminal_cost_is_the_cost_to_go_of_the_linearised_cascade(cfg):
     """``rti.terminal_weight``: P = L'L solves A'PA - P + Q = 0 (A the dq closed loop per unit, Q the v_dc stage
     cost); the steady state it measures from follows the load (true steady states within 2e-3 per unit)."""
-    from ocp.linearize import linearize_dq
-    from ocp.mpc_rti import terminal_cost
-    from ocp.per_unit import state_scale
-    from ocp.steady_state import operating_point
+    from ocp.analysis.linearize import linearize_dq
+    from ocp.control.mpc_rti import terminal_cost
+    from ocp.model.per_unit import state_scale
+    from ocp.model.steady_state import operating_point
 
     L, z_eq, S = terminal_cost(cfg)
     sc = state_scale(cfg)
@@ -193,8 +192,8 @@ def test_the_terminal_cost_is_the_cost_to_go_of_the_linearised_cascade(cfg):
 def test_the_oracle_is_told_the_future_of_the_grid_it_acts_on(cfg):
     """A healthy grid 10 % above the model's V_g: the oracle predicts with the plant's own future (it tripped at
     step 37 when told the model's nominal grid) and stays at the operating point like the causal controller."""
-    from ocp.scenarios import Profile
-    from ocp.steady_state import initial_state
+    from ocp.model.scenarios import Profile
+    from ocp.model.steady_state import initial_state
 
     plant = cfg.replace(drive=dataclasses.replace(cfg.drive, V_g=1.1 * cfg.drive.V_g))
     prof = Profile(300)

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from ocp.params import (Config, ConfigError, ControllerParams, DriveParams, RenParams, ScenarioParams, TrainParams,
+from ocp.model.params import (Config, ConfigError, ControllerParams, DriveParams, RenParams, ScenarioParams, TrainParams,
                         load_config, save_config)
-from ocp.scenarios import Fault, Profile, parse_profile
+from ocp.model.scenarios import Fault, Profile, parse_profile
 
 
 def test_preset_is_default_and_round_trips(tmp_path):

@@ -5,14 +5,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from ocp.backends import NUMPY
-from ocp.closed_loop import SIGNALS, simulate
-from ocp.frames import rotate_currents
-from ocp.metrics import trajectory_metrics
-from ocp.per_unit import state_scale
-from ocp.plant import plant_step
-from ocp.scenarios import Profile, balanced, clarke, disturbance, grid_voltage, phase_drop
-from ocp.scenarios import test_profile as paper_profile
+from ocp.model.backends import NUMPY
+from ocp.model.closed_loop import SIGNALS, simulate
+from ocp.model.frames import rotate_currents
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.per_unit import state_scale
+from ocp.model.plant import plant_step
+from ocp.model.scenarios import Profile, balanced, clarke, disturbance, grid_voltage, phase_drop
+from ocp.model.scenarios import test_profile as paper_profile
 
 
 def test_steady_state_at_full_load(cfg, eta0):

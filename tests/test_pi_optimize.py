@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from ocp import pi_optimize
-from ocp.closed_loop import simulate
-from ocp.metrics import trajectory_metrics
-from ocp.params import Config, ScenarioParams, load_config
-from ocp.pi_optimize import OptimizeSettings, TUNED, admissible, batch_cost, gains_at, margin_rows, optimize_gains
-from ocp.tuning import analyse
-from ocp.scenarios import disturbance, fault_set
-from ocp.steady_state import operating_point
+from ocp.analysis import pi_optimize
+from ocp.model.closed_loop import simulate
+from ocp.model.metrics import trajectory_metrics
+from ocp.model.params import Config, ScenarioParams, load_config
+from ocp.analysis.pi_optimize import OptimizeSettings, TUNED, admissible, batch_cost, gains_at, margin_rows, optimize_gains
+from ocp.analysis.tuning import analyse
+from ocp.model.scenarios import disturbance, fault_set
+from ocp.model.steady_state import operating_point
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_gradient_matches_finite_difference_and_simulate(short):
     f = batch_cost(short, TUNED, short.scenarios.horizon, 2)
     theta = np.full(len(TUNED), 0.1)
     costs, jac = (np.asarray(x) for x in f(theta, d, eta0))
-    # the cost is the one of ocp.metrics on the CasADi simulation with the same gains
+    # the cost is the one of ocp.model.metrics on the CasADi simulation with the same gains
     tuned = short.replace(controller=gains_at(short.controller, TUNED, theta))
     ref = trajectory_metrics(simulate(tuned, eta0, disturbance(profiles[1], short.drive)), tuned)
     assert costs[0, 1] == pytest.approx(ref["cost"], rel=1e-12)

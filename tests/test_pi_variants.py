@@ -9,20 +9,20 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from compare import controllers as registry
-from compare.claims import CLAIMS, Evidence, check, gap_closed
-from ocp.closed_loop import simulate
-from ocp.params import Config
-from ocp.pi_optimize import admissible
-from ocp.pi_variants import TUNED, TUNED_FF, gains_file, run_pi_ff, run_pi_tuned, run_pi_tuned_ff
-from ocp.scenarios import balanced, disturbance, phase_drop
-from ocp.steady_state import operating_point
+from compare.run import controllers as registry
+from compare.report.claims import CLAIMS, Evidence, check, gap_closed
+from ocp.model.closed_loop import simulate
+from ocp.model.params import Config
+from ocp.analysis.pi_optimize import admissible
+from ocp.control.cascades import TUNED, TUNED_FF, gains_file
+from ocp.model.scenarios import balanced, disturbance, phase_drop
+from ocp.model.steady_state import operating_point
 
 FAULT = phase_drop(600, 100, 500, 1.0)
 
 
 def test_pi_ff_is_the_cascade_with_the_feedforward(cfg, eta0):
-    traj = run_pi_ff(cfg, FAULT, eta0)
+    traj = registry.runner("pi-ff")(cfg, FAULT, eta0)
     on = cfg.replace(controller=replace(cfg.controller, K_ff=1.0))
     ref = simulate(on, operating_point(on), disturbance(FAULT, on.drive))
     assert np.array_equal(traj["eta"], ref["eta"])
@@ -30,12 +30,12 @@ def test_pi_ff_is_the_cascade_with_the_feedforward(cfg, eta0):
     assert not np.array_equal(traj["eta"], simulate(cfg, eta0, disturbance(FAULT, cfg.drive))["eta"])
 
 
-@pytest.mark.parametrize("runner", [run_pi_ff, run_pi_tuned, run_pi_tuned_ff], ids=["pi-ff", "pi-tuned", "pi-tuned-ff"])
-def test_a_partial_load_run_starts_settled_at_that_load(cfg, runner):
+@pytest.mark.parametrize("name", ["pi-ff", "pi-tuned", "pi-tuned-ff"])
+def test_a_partial_load_run_starts_settled_at_that_load(cfg, name):
     """Before the fault of a 30 %-load profile the drive sits in that load's steady state (a start from the
     full-load state would swing the current and v_dc before anything happens)."""
     prof = phase_drop(400, 300, 380, 1.0, load=0.3)
-    eta = runner(cfg, prof, None)["eta"][:300]
+    eta = registry.runner(name)(cfg, prof, None)["eta"][:300]
     i_g = np.hypot(eta[:, 2], eta[:, 3])
     assert np.ptp(eta[:, 1]) < 0.1 and np.ptp(i_g) < 0.01 * i_g.mean()
     full = np.hypot(*operating_point(cfg)[2:4])
@@ -47,15 +47,15 @@ def test_shipped_gains_accepted_and_start_settled(cfg, path):
     assert main(["tune", "--check", str(path)]) == 0
     tuned = cfg.replace(controller=gains_file(path))
     assert admissible(tuned) == []
-    run = run_pi_tuned(cfg, balanced(400), None, gains=path)
+    run = registry.runner("pi-tuned")(cfg, balanced(400), None, gains=path)
     assert np.allclose(run["eta"][-1, :2], run["eta"][0, :2], rtol=1e-9)  # w and v_dc stay put
     assert run["eta"][0, 1] == pytest.approx(cfg.drive.v_ref, rel=1e-6)
 
 
 def test_tuned_runners_use_the_plant_of_the_scenario(cfg, eta0):
     plant = cfg.replace(drive=replace(cfg.drive, C=0.8 * cfg.drive.C))
-    a = run_pi_tuned_ff(cfg, FAULT, eta0, plant_cfg=plant)
-    b = run_pi_tuned_ff(cfg, FAULT, eta0)
+    a = registry.runner("pi-tuned-ff")(cfg, FAULT, eta0, plant_cfg=plant)
+    b = registry.runner("pi-tuned-ff")(cfg, FAULT, eta0)
     tuned = plant.replace(controller=gains_file(TUNED_FF))
     assert np.array_equal(a["eta"], simulate(tuned, operating_point(tuned), disturbance(FAULT, tuned.drive))["eta"])
     assert not np.array_equal(a["eta"], b["eta"])

@@ -10,9 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ocp.model.metrics import untimed
+
 from afe.cli import main
-from compare.metrics import protection_trips
-from ocp.params import Config, ConfigError, load_config
+from compare.run.metrics import protection_trips
+from ocp.model.params import Config, ConfigError, load_config
 
 #: a deep phase-C fault on which the base cascade's |i_g| peaks at about 1.023 i_max
 PROFILE = ["--profile", "phase_c:100:600:1", "--steps", "1000"]
@@ -43,8 +45,8 @@ def test_a_run_past_a_trip_limit_is_marked_with_step_and_signal(tmp_path, capsys
     assert low["trip_step_v_dc"] is None
     assert f"TRIPPED the drive's protection at step {first}: |i_g| above 1.02 i_max" in err
     # the limits mark the run; they change none of its numbers
-    assert {k: v for k, v in low.items() if not k.startswith("trip")} == \
-        {k: v for k, v in plain.items() if not k.startswith("trip")}
+    assert {k: v for k, v in untimed(low).items() if not k.startswith("trip")} == \
+        {k: v for k, v in untimed(plain).items() if not k.startswith("trip")}
 
 
 def test_trip_steps_of_each_signal():

@@ -19,8 +19,8 @@ import afe.cmd_simulate
 import rpb.train
 from afe.cli import main
 from afe.common import MAX_STEPS, max_workers
-from ocp.executor import run_tasks
-from ocp.pi_variants import gains_file
+from ocp.runtime.executor import run_tasks
+from ocp.control.cascades import gains_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -216,7 +216,7 @@ def test_an_interrupted_optimization_keeps_its_finished_iterations(tmp_path, mon
 
 
 def test_a_retry_completes_the_incomplete_top_level_report(tmp_path, monkeypatch, capsys):
-    import ocp.pi_variants
+    import ocp.control.cascades
 
     cfg = tmp_path / "short.toml"
     cfg.write_text("[scenarios]\nfault_start = 100\nfault_length = 200\nhorizon = 400\n")
@@ -227,11 +227,11 @@ def test_a_retry_completes_the_incomplete_top_level_report(tmp_path, monkeypatch
     def broken(*args, **kwargs):
         raise RuntimeError("a transient failure")
 
-    real = ocp.pi_variants.run_pi_ff
-    monkeypatch.setattr(ocp.pi_variants, "run_pi_ff", broken)
+    real = ocp.control.cascades.make_pi_ff
+    monkeypatch.setattr(ocp.control.cascades, "make_pi_ff", broken)
     assert main(argv) == 1
     assert "**1 runs failed**" in (out / "report.md").read_text()
-    monkeypatch.setattr(ocp.pi_variants, "run_pi_ff", real)
+    monkeypatch.setattr(ocp.control.cascades, "make_pi_ff", real)
     assert main(argv) == 0  # the retry the message asks for
     report = (out / "report.md").read_text()
     assert "runs failed" not in report and "1 runs computed, 1 resumed" in report

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ocp.params import Config, ConfigError, DriveParams, RenParams
+from ocp.model.params import Config, ConfigError, DriveParams, RenParams
 from rpb import checkpoint
 from rpb.export import SHIPPED
 from rpb.imc import RpbModel
@@ -119,9 +119,9 @@ def test_load_controller_adopts_the_checkpoints_rpb_section(tmp_path, eta0):
     """A dq-input checkpoint runs in a suite whose config has the paper's rpb section (rpb-robust)."""
     import dataclasses
 
-    from ocp.scenarios import phase_drop
+    from ocp.model.scenarios import phase_drop
     from rpb.checkpoint import load_controller, save
-    from rpb.export import run_rpb_robust
+    from compare.run.controllers import runner
     from rpb.imc import RpbModel
 
     base_cfg = Config()
@@ -130,7 +130,7 @@ def test_load_controller_adopts_the_checkpoints_rpb_section(tmp_path, eta0):
     model, got = load_controller(path, base_cfg)
     assert got.rpb == own.rpb and got.drive == base_cfg.drive
     prof = phase_drop(300, 50, 250, 1.0, "phase_b")
-    traj = run_rpb_robust(base_cfg, prof, eta0, checkpoint=path)
+    traj = runner("rpb-robust")(base_cfg, prof, eta0, checkpoint=path)
     assert np.abs(traj["u"]).max() > 0.01
     other = base_cfg.replace(drive=dataclasses.replace(base_cfg.drive, C=5e-3))
     with pytest.raises(ConfigError, match="drive.C"):
@@ -142,10 +142,10 @@ def test_a_checkpoint_on_another_cascade_runs_on_that_cascade(tmp_path):
     with a zero offset it is that cascade alone (``pi-tuned-ff``), to the rounding of the two simulators."""
     import torch
 
-    from ocp.pi_variants import TUNED_FF, gains_file, run_pi_tuned_ff
-    from ocp.scenarios import phase_drop
+    from ocp.control.cascades import TUNED_FF, gains_file
+    from ocp.model.scenarios import phase_drop
     from rpb.checkpoint import load_controller, save
-    from rpb.export import run_rpb_robust
+    from compare.run.controllers import runner
     from rpb.imc import RpbModel
 
     base_cfg = Config()
@@ -158,8 +158,8 @@ def test_a_checkpoint_on_another_cascade_runs_on_that_cascade(tmp_path):
     _, got = load_controller(path, base_cfg)
     assert got.controller == own.controller and got.controller != base_cfg.controller
     prof = phase_drop(400, 100, 300, 1.0, "phase_a", load=0.4)
-    traj = run_rpb_robust(base_cfg, prof, np.full(10, np.nan), checkpoint=path)  # eta0 gives way
-    ref = run_pi_tuned_ff(base_cfg, prof, None)
+    traj = runner("rpb-robust")(base_cfg, prof, np.full(10, np.nan), checkpoint=path)  # eta0 gives way
+    ref = runner("pi-tuned-ff")(base_cfg, prof, None)
     assert np.abs(traj["u"]).max() == 0.0
     np.testing.assert_allclose(traj["eta"], ref["eta"], rtol=1e-9, atol=1e-9)
 
@@ -168,8 +168,8 @@ def test_a_checkpoint_on_another_cascade_runs_on_that_cascade(tmp_path):
 def test_shipped_robust_checkpoints_are_their_configs_on_the_pi_tuned_ff_cascade(name):
     """Each robust checkpoint belongs to its shipped TOML (every section a model depends on), and that
     TOML's cascade is pi-tuned-ff's, gain for gain (the two files hold one set of gains twice)."""
-    from ocp.params import load_config
-    from ocp.pi_variants import TUNED_FF, gains_file
+    from ocp.model.params import load_config
+    from ocp.control.cascades import TUNED_FF, gains_file
     from rpb.export import ROBUST
 
     toml = ROBUST.parent / f"{name}.toml"

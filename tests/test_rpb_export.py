@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from ocp.params import Config, RenParams
-from ocp.scenarios import phase_drop
+from ocp.model.params import Config, RenParams
+from ocp.model.scenarios import disturbance, phase_drop
 from rpb.export import run_rpb
 from rpb.imc import RpbModel, make_batch, make_step, rollout
 from rpb.ren import ContractingREN, L2GainREN
@@ -38,20 +38,28 @@ def _rows(a: np.ndarray) -> torch.Tensor:
 
 
 def test_generated_c_gives_the_casadi_and_torch_u_over_a_fault(eta0):
-    from ocp import codegen
-    from rpb.export import rollout_c
+    from ocp.runtime import codegen
+    from rpb.export import controller_function
 
     if codegen.compiler() is None:
         pytest.skip("no C compiler: the Python path runs instead")
     cfg = Config(rpb=RenParams(init_std=0.3))
     model = RpbModel(cfg, seed=1)
     prof = phase_drop(600, 100, 400, 0.8)
-    ref = run_rpb(cfg, prof, eta0, model=model)
-    res = rollout_c(model, cfg, prof, eta0)
+    ref = run_rpb(cfg, prof, eta0, model=model, path="python")
+    res = run_rpb(cfg, prof, eta0, model=model, path="c")
     assert np.abs(ref["u"]).max() > 0.05
-    assert np.abs(res["u"] - ref["u"]).max() <= 1e-12
-    assert np.abs(res["eta"] - ref["eta"]).max(axis=0).max() <= 1e-9
-    assert ref["step_time_c"].shape == (600,) and np.all(ref["step_time_c"] > 0)
+    assert np.array_equal(res["u"], ref["u"]) and np.array_equal(res["eta"], ref["eta"])  # bit for bit
+    assert res["step_time_c"].shape == (600,) and np.all(res["step_time_c"] > 0) and "step_time_c" not in ref
+    # the controller's inputs at every step: its internal model and REN state, replayed on CasADi's VM
+    f, n = controller_function(model, cfg), model.ren.n_states
+    res["d_nom"] = disturbance(prof, cfg.drive, nominal=True)
+    res["hat"], res["x"] = np.zeros((600, 10)), np.zeros((600, n))
+    hat, x = eta0.copy(), np.zeros(n)
+    for t in range(600):
+        res["hat"][t], res["x"][t] = hat, x
+        _, x, hat = (np.asarray(v).ravel() for v in f(res["eta"][t], hat, x, res["d"][t], res["d_nom"][t],
+                                                      res["sigma"][t]))
     # the torch step, on the controller inputs of every step at once (a batch of 600), gives the same u
     step = make_step(cfg)
     with torch.no_grad():
@@ -64,7 +72,7 @@ def test_generated_c_gives_the_casadi_and_torch_u_over_a_fault(eta0):
 def test_dq_inputs_are_rotation_equivariant(eta0):
     """Rotating the whole grid (and so the nominal frame) rotates rPB's u with it: the dq controller reads
     only relative angles. The alpha-beta controller of the paper does not."""
-    from ocp.steady_state import rotate_currents
+    from ocp.model.steady_state import rotate_currents
 
     prof = phase_drop(400, 100, 300, 0.9, "phase_b")
     angle = 2 * np.pi / 3

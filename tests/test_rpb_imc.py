@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from compare.controllers import run_base
-from ocp.backends import NUMPY
-from ocp.closed_loop import STATES, step
-from ocp.params import Config, ConfigError, RenParams
-from ocp.per_unit import E_F, state_scale
-from ocp.scenarios import Profile, balanced, disturbance, fault_set, phase_drop
-from ocp.scenarios import test_profile as paper_profile
-from ocp.steady_state import initial_state, operating_point
+from compare.run.controllers import run_base
+from ocp.model.backends import NUMPY
+from ocp.model.closed_loop import STATES, simulate, step
+from ocp.model.params import Config, ConfigError, RenParams
+from ocp.model.per_unit import E_F, state_scale
+from ocp.model.scenarios import Profile, balanced, disturbance, fault_set, phase_drop
+from ocp.model.scenarios import test_profile as paper_profile
+from ocp.model.steady_state import initial_state, operating_point
 from rpb.export import run_rpb
 from rpb.imc import (MLP_INPUTS, REN_MEASURED, RpbModel, base_reference, input_scale, make_batch, make_step, rollout,
                      window)
@@ -195,7 +195,9 @@ def test_never_worse_against_own_and_paper_takes_the_stricter_extremes():
     """``train.never_against = 'own+paper'`` on a cascade with other gains: the floor of v_dc is the higher of
     the two cascades' minima and the ceiling of |i_g| the lower of their maxima, each cascade from its own
     operating point; with 'own' they are the own cascade's alone."""
-    from ocp.pi_variants import TUNED_FF, gains_file, run_with
+    from ocp.control.cascades import TUNED_FF, gains_file
+    from ocp.model.scenarios import disturbance
+    from ocp.model.steady_state import initial_state
 
     own = Config(controller=gains_file(TUNED_FF))
     prof = phase_drop(400, 100, 350, 1.0, "phase_b", load=0.5)
@@ -203,7 +205,8 @@ def test_never_worse_against_own_and_paper_takes_the_stricter_extremes():
     for against in ("own", "own+paper"):
         cfg = own.replace(train=dataclasses.replace(own.train, never_weight=1.0, never_against=against))
         ref[against] = make_batch(cfg, [prof]).reference[0, 1:, 0].numpy()
-    runs = {name: run_with(c.controller, c, prof)["eta"][1:] for name, c in (("own", own), ("paper", Config()))}
+    runs = {name: simulate(c, initial_state(c, prof), disturbance(prof, c.drive))["eta"][1:]
+            for name, c in (("own", own), ("paper", Config()))}
     low = {k: e[:, 1].min() for k, e in runs.items()}
     high = {k: np.hypot(e[:, 2], e[:, 3]).max() for k, e in runs.items()}
     assert low["own"] != pytest.approx(low["paper"], abs=1.0)  # the two cascades do differ here

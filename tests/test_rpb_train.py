@@ -9,7 +9,7 @@ from safetensors.torch import load_file
 
 import rpb.train as train_mod
 from afe.cli import main
-from ocp.params import Config, ConfigError
+from ocp.model.params import Config, ConfigError
 from rpb.imc import Rollout
 
 TINY = {

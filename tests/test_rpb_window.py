@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from compare import controllers as registry
-from compare.metrics import scenario_metrics
-from compare.never_worse import plug_ins
-from compare.scenarios import family
-from ocp.params import Config, ConfigError, RenParams
-from ocp.scenarios import Profile, disturbance, phase_drop
-from ocp.steady_state import initial_state
+from compare.run import controllers as registry
+from compare.run.metrics import scenario_metrics
+from compare.report.never_worse import plug_ins
+from compare.run.scenarios import family
+from ocp.model.params import Config, ConfigError, RenParams
+from ocp.model.scenarios import Profile, disturbance, phase_drop
+from ocp.model.steady_state import initial_state
 from rpb.checkpoint import load_controller
 from rpb.export import run_rpb
 from rpb.imc import RpbModel, make_batch, make_step, rollout, sequence_estimate, window

@@ -12,12 +12,12 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from compare.controllers import run_base
-from compare.scenarios import LOAD_FRACTIONS
-from ocp.params import ENVELOPE, Config, ConfigError
-from ocp.scenarios import (FAULT_KINDS, Fault, LoadStep, Profile, disturbance, fault_set, grid_voltage, load_torque,
+from compare.run.controllers import run_base
+from compare.run.scenarios import LOAD_FRACTIONS
+from ocp.model.params import ENVELOPE, Config, ConfigError
+from ocp.model.scenarios import (FAULT_KINDS, Fault, LoadStep, Profile, disturbance, fault_set, grid_voltage, load_torque,
                            parse_profile, phase_drop)
-from ocp.steady_state import initial_state, operating_point
+from ocp.model.steady_state import initial_state, operating_point
 
 CFG = Config()
 
@@ -98,7 +98,7 @@ def test_disturbance_at_partial_load_has_the_load_outside_the_load_steps() -> No
 
 
 def test_one_load_range_for_profiles_load_steps_and_the_drive() -> None:
-    """Every load is refused past the one bound of ocp.params.ENVELOPE (load steps may also be negative)."""
+    """Every load is refused past the one bound of ocp.model.params.ENVELOPE (load steps may also be negative)."""
     top = ENVELOPE.load_max
     for ok in (0.0, 1.05, top):  # 1.05: the load family's torque-limit load
         assert Profile(10, load=ok).load == ok
@@ -115,7 +115,7 @@ def test_one_load_range_for_profiles_load_steps_and_the_drive() -> None:
 def test_no_steady_state_past_the_torque_limit_is_one_line_within_30_s(tmp_path) -> None:
     """At the torque limit no steady state exists: a bounded Newton fails naming the load, no NaN warnings
     (CasADi's line search went on without end, printing a warning per evaluation)."""
-    code = ("from ocp.params import Config\nfrom ocp.steady_state import operating_point\n"
+    code = ("from ocp.model.params import Config\nfrom ocp.model.steady_state import operating_point\n"
             "try:\n    operating_point(Config(), load=1.05)\nexcept ValueError as exc:\n    print(exc)\n")
     env = {**os.environ, "AFE_CACHE_DIR": str(tmp_path)}
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30, env=env)

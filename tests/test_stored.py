@@ -10,14 +10,16 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from ocp import bounds, steady_state, stored
-from ocp.atomic import atomic_write
-from ocp.scenarios import phase_drop
+from ocp.optimal import bounds
+from ocp.model import steady_state
+from ocp.runtime import stored
+from ocp.runtime.atomic import atomic_write
+from ocp.model.scenarios import phase_drop
 
 
 @pytest.fixture
 def code_copy(tmp_path, monkeypatch):
-    """A copy of the project's ``ocp`` package as the code that is hashed (:data:`ocp.stored.ROOT`)."""
+    """A copy of the project's ``ocp`` package as the code that is hashed (:data:`ocp.runtime.stored.ROOT`)."""
     root = tmp_path / "src"
     shutil.copytree(stored.ROOT / "ocp", root / "ocp", ignore=shutil.ignore_patterns("__pycache__"))
     monkeypatch.setattr(stored, "ROOT", root)
@@ -35,10 +37,10 @@ def _edit(path):
 
 def test_the_code_of_a_result_is_its_module_and_every_project_module_it_imports():
     op = set(stored.module_sources(steady_state.SOURCES))
-    assert {"ocp/steady_state.py", "ocp/plant.py", "ocp/closed_loop.py", "ocp/params.py"} <= op
-    assert "ocp/nlp.py" not in op and "ocp/figures.py" not in op  # not what it is computed with
+    assert {"ocp/model/steady_state.py", "ocp/model/plant.py", "ocp/model/closed_loop.py", "ocp/model/params.py"} <= op
+    assert "ocp/optimal/nlp.py" not in op and "ocp/analysis/figures.py" not in op  # not what it is computed with
     bound = set(stored.module_sources(bounds.SOURCES))
-    assert op | {"ocp/bounds.py", "ocp/nlp.py"} <= bound and "ocp/mpc_rti.py" not in bound
+    assert op | {"ocp/optimal/bounds.py", "ocp/optimal/nlp.py"} <= bound and "ocp/control/mpc_rti.py" not in bound
 
 
 def test_a_model_code_change_recomputes_the_operating_point_and_the_bound(cfg, code_copy, tmp_path, monkeypatch):
@@ -61,20 +63,20 @@ def test_a_model_code_change_recomputes_the_operating_point_and_the_bound(cfg, c
                                         "success": True}, {})
     assert bounds._cached(tmp_path / "bounds", cfg, fault) is not None
 
-    _edit(code_copy / "ocp" / "plant.py")
+    _edit(code_copy / "ocp" / "model" / "plant.py")
     operating_point()
     assert len(solved) == 2 and steady_state.operating_point_path(cfg) != path  # recomputed, under a new key
     assert bounds.bound_key(cfg, fault) != key and bounds._cached(tmp_path / "bounds", cfg, fault) is None
     key = bounds.bound_key(cfg, fault)
     new = steady_state.operating_point_path(cfg)
-    _edit(code_copy / "ocp" / "nlp.py")  # the bound's code, not the operating point's
+    _edit(code_copy / "ocp" / "optimal" / "nlp.py")  # the bound's code, not the operating point's
     assert bounds.bound_key(cfg, fault) != key
     operating_point()
     assert len(solved) == 2 and steady_state.operating_point_path(cfg) == new
 
 
 def test_the_generated_c_is_keyed_by_the_code_that_builds_it(code_copy, tmp_path, monkeypatch):
-    from ocp import codegen
+    from ocp.runtime import codegen
 
     if codegen.compiler() is None:
         pytest.skip("no C compiler")
@@ -85,7 +87,7 @@ def test_the_generated_c_is_keyed_by_the_code_that_builds_it(code_copy, tmp_path
     f = ca.Function("keyed", [x], [2 * x])
     so = codegen.compile_function(f)
     assert codegen.compile_function(f) == so
-    _edit(code_copy / "ocp" / "codegen.py")
+    _edit(code_copy / "ocp" / "runtime" / "codegen.py")
     assert codegen.compile_function(f) != so
 
 

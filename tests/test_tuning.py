@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from afe.cli import main
-from ocp.linearize import equilibrium, floquet_check, linearize_dq
-from ocp.params import Config, ControllerParams, load_config
-from ocp.steady_state import operating_point
-from ocp.tuning import analyse, gains_from_targets, parse_loop_values, targets_from_specs, unstable_loops
+from ocp.analysis.linearize import equilibrium, floquet_check, linearize_dq
+from ocp.model.params import Config, ControllerParams, load_config
+from ocp.model.steady_state import operating_point
+from ocp.analysis.tuning import analyse, gains_from_targets, parse_loop_values, targets_from_specs, unstable_loops
 
 GAINS = ("K_Pi", "K_Ii", "xi_i_max", "K_Pv", "K_Iv", "K_Pw", "K_Iw")
 

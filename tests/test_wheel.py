@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from compare import controllers as registry
+from compare.run import controllers as registry
 
 pytestmark = pytest.mark.wheel
 
