@@ -29,3 +29,4 @@ def eta0(cfg):
     from ocp.model.steady_state import operating_point
 
     return operating_point(cfg)
+

@@ -16,6 +16,7 @@ from afe.cli import main
 from ocp.model.params import Config
 from rpb import checkpoint
 from rpb.imc import RpbModel
+from tomlfile import write_toml
 
 TINY = {
     "scenarios": {"n_train": 4, "n_heldout": 2, "fault_start": 10, "fault_length": 40, "fault_jitter": 8,
@@ -23,15 +24,6 @@ TINY = {
     "rpb": {"n_states": 4, "n_neurons": 4},
     "train": {"epochs": 1, "batch": 2, "checkpoint_every": 1, "n_val": 2},
 }
-
-
-def _toml(data: dict, path: Path) -> Path:
-    lines = []
-    for sec, table in data.items():
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {v!r}" for k, v in table.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
 
 
 def _rewrite(src: Path, dst: Path, tensors=None, meta=None) -> Path:
@@ -59,7 +51,7 @@ def run(tmp_path_factory) -> tuple[Path, Path]:
     """A one-epoch tiny training run: its folder and its config file."""
     d = tmp_path_factory.mktemp("run")
     train_mod.train(Config.from_dict(TINY), d / "out", compile=False, progress=False)
-    return d / "out", _toml(TINY, d / "tiny.toml")
+    return d / "out", write_toml(d / "tiny.toml", TINY)
 
 
 def test_a_tensor_of_the_wrong_dtype_is_refused_naming_file_tensor_and_dtype(shipped_like, tmp_path, capsys):
@@ -121,7 +113,7 @@ def test_a_refused_resume_names_the_field_that_differs(run, tmp_path, capsys):
     other = json.loads(json.dumps(TINY))
     other["train"]["lr"] = 0.002
     other["scenarios"]["train_seed"] = 5
-    cfg = _toml(other, tmp_path / "other.toml")
+    cfg = write_toml(tmp_path / "other.toml", other)
     assert main(["train", "--config", str(cfg), "--resume", "--epochs", "2", "--out", str(src),
                  "--no-progress"]) == 2
     err = capsys.readouterr().err

@@ -209,3 +209,10 @@ def test_full_test_profile_bound(cfg, tmp_path):
     assert np.abs(traj["eta"][:, 1] - traj["eta_nlp"][:, 1]).max() < 2.0
     assert np.abs(traj["eta"][:, 2:4] - traj["eta_nlp"][:, 2:4]).max() < 2.0
     assert rec["replay_cost"] == pytest.approx(rec["nlp_cost"], abs=1e-8)
+
+
+def test_one_configuration_per_profile_must_match_the_profiles(cfg, tmp_path):
+    from ocp.model.scenarios import phase_drop
+
+    with pytest.raises(ValueError, match="configs has 1 entries for 2 profiles"):
+        bounds.bound_profiles(cfg, [phase_drop(100, 10, 50, 1.0)] * 2, configs=[cfg], cache=tmp_path, progress=False)

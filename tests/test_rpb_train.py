@@ -11,6 +11,7 @@ import rpb.train as train_mod
 from afe.cli import main
 from ocp.model.params import Config, ConfigError
 from rpb.imc import Rollout
+from tomlfile import write_toml
 
 TINY = {
     "scenarios": {"n_train": 4, "n_heldout": 2, "fault_start": 10, "fault_length": 40, "fault_jitter": 8,
@@ -127,29 +128,20 @@ def test_init_accepts_another_loss_not_another_drive(tiny, tmp_path):
                         progress=False)
 
 
-def _toml(path: Path, data: dict) -> Path:
-    lines = []
-    for sec, table in data.items():
-        lines.append(f"[{sec}]")
-        lines += [f"{k} = {v}" for k, v in table.items()]
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 def test_resume_without_epochs_continues_to_the_original_count(tiny, tmp_path, capsys, monkeypatch):
     # a run started for 2 epochs (--epochs 2 over a config of 3) and killed after its first
     real = train_mod.train
     started = dataclasses.replace(tiny, train=dataclasses.replace(tiny.train, epochs=2))
     real(started, tmp_path / "run", epochs=1, compile=False, progress=False)
     monkeypatch.setattr(train_mod, "train", lambda *a, **kw: real(*a, **{**kw, "compile": False}))
-    conf = _toml(tmp_path / "tiny.toml", TINY)
+    conf = write_toml(tmp_path / "tiny.toml", TINY)
     assert main(["train", "--config", str(conf), "--out", str(tmp_path / "run"), "--resume", "--no-progress",
                  "--json"]) == 0
     assert '"epochs": 2' in capsys.readouterr().out
 
 
 def test_run_killed_before_its_first_checkpoint_says_how_to_restart(tmp_path, capsys):
-    conf = _toml(tmp_path / "tiny.toml", TINY)
+    conf = write_toml(tmp_path / "tiny.toml", TINY)
     out = tmp_path / "run"
     out.mkdir()
     (out / "best.safetensors").write_bytes(b"x")  # validated once, then killed before last.safetensors

@@ -215,20 +215,17 @@ def _bound_tasks(cfg: Config, tasks: list[Task], workers: int, scheduler: str | 
     if not tasks:
         return
     bounds = importlib.import_module(registry.bound().make)
-    groups: dict[tuple, list[Task]] = {}
-    for t in tasks:  # one bound_profiles call per plant
-        groups.setdefault(t.scenario.plant, []).append(t)
-    for group in groups.values():
-        plant = group[0].scenario.plant_cfg(cfg) or cfg
-        sols = bounds.bound_profiles(plant, [t.scenario.profile for t in group], workers=workers,
-                                     scheduler=scheduler, progress=progress, worker_timeout=worker_timeout)
-        for task, sol in zip(group, sols):
-            if sol.get("lost"):  # its worker was lost: a failed run, retried next time
-                yield task, _record(task, {}, math.nan, error=sol["status"]), None
-                continue
-            sol, arrays = bounds.check_bound(plant, task.scenario.profile, sol, peers(task))
-            full = arrays if arrays is not None else (bounds.load_trajectory(sol) if sol.get("trajectory") else None)
-            yield (task, *_bound_record(cfg, task, sol, full))
+    plants = [t.scenario.plant_cfg(cfg) or cfg for t in tasks]
+    # one batch over every plant: a bound per task in parallel, whatever its plant
+    sols = bounds.bound_profiles(cfg, [t.scenario.profile for t in tasks], workers=workers, scheduler=scheduler,
+                                 progress=progress, worker_timeout=worker_timeout, configs=plants)
+    for task, plant, sol in zip(tasks, plants, sols):
+        if sol.get("lost"):  # its worker was lost: a failed run, retried next time
+            yield task, _record(task, {}, math.nan, error=sol["status"]), None
+            continue
+        sol, arrays = bounds.check_bound(plant, task.scenario.profile, sol, peers(task))
+        full = arrays if arrays is not None else (bounds.load_trajectory(sol) if sol.get("trajectory") else None)
+        yield (task, *_bound_record(cfg, task, sol, full))
 
 
 def _bound_record(cfg: Config, task: Task, sol: dict[str, Any], full: dict[str, np.ndarray] | None

@@ -333,20 +333,21 @@ def _cached(cache: Path, cfg: Config, profile: Profile) -> dict[str, Any] | None
     return record
 
 
-def _completed(cfg: Config, profiles: list[Profile], todo: list[int], workers: int, scheduler: Any,
+def _completed(cfgs: list[Config], profiles: list[Profile], todo: list[int], workers: int, scheduler: Any,
                note: Callable[[str], None], worker_timeout: float
                ) -> Iterator[tuple[int, tuple[dict[str, Any], dict[str, np.ndarray]] | Lost]]:
     """``(index, solve_bound(...))`` as each fault finishes (:func:`ocp.runtime.executor.run_tasks`), or
     ``(index, Lost)`` for a fault whose worker was lost."""
-    with closing(run_tasks(solve_bound, [(cfg, profiles[i]) for i in todo], workers=workers, scheduler=scheduler,
-                           note=note, worker_timeout=worker_timeout)) as results:
+    with closing(run_tasks(solve_bound, [(cfgs[i], profiles[i]) for i in todo], workers=workers,
+                           scheduler=scheduler, note=note, worker_timeout=worker_timeout)) as results:
         for j, result in results:
             yield todo[j], result
 
 
 def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None = None, scheduler: Any = None,
                    cache: str | Path | None = None, progress: bool = True, force: bool = False,
-                   retry_failed: bool = False, worker_timeout: float = WORKER_TIMEOUT) -> list[dict]:
+                   retry_failed: bool = False, worker_timeout: float = WORKER_TIMEOUT,
+                   configs: list[Config] | None = None) -> list[dict]:
     """OCP bounds of a list of faults, in parallel, cached.
 
     Parameters
@@ -364,6 +365,8 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     retry_failed : recompute the cached entries of failed solves only, reuse the successes
         (``afe bounds --resume``)
     worker_timeout : s a Dask run waits with no worker connected before the rest is not run
+    configs : one configuration per profile instead of ``cfg`` for all (faults on several plants, e.g. model
+        mismatch, solved in one batch: each worker builds an NLP once per configuration and horizon)
 
     Returns
     -------
@@ -399,7 +402,10 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
     workers = (os.cpu_count() or 1) if workers is None else workers
     if workers < 1:
         raise ValueError(f"workers = {workers} is invalid: must be >= 1")
-    results: list[dict | None] = [None if force else _cached(cache, cfg, p) for p in profiles]
+    cfgs = [cfg] * len(profiles) if configs is None else list(configs)
+    if len(cfgs) != len(profiles):
+        raise ValueError(f"configs has {len(cfgs)} entries for {len(profiles)} profiles")
+    results: list[dict | None] = [None if force else _cached(cache, c, p) for c, p in zip(cfgs, profiles)]
     if retry_failed:
         results = [r if r is not None and r["success"] else None for r in results]
     todo = [i for i, r in enumerate(results) if r is None]
@@ -407,9 +413,9 @@ def bound_profiles(cfg: Config, profiles: list[Profile], *, workers: int | None 
 
     with tqdm(total=len(profiles), initial=len(profiles) - len(todo), desc="bounds", unit="fault",
               disable=not progress) as bar:
-        for i, result in _completed(cfg, profiles, todo, workers, scheduler, bar.write, worker_timeout):
+        for i, result in _completed(cfgs, profiles, todo, workers, scheduler, bar.write, worker_timeout):
             if isinstance(result, Lost):
-                record = results[i] = _lost_record(cfg, profiles[i], result)
+                record = results[i] = _lost_record(cfgs[i], profiles[i], result)
             else:  # stored as each finishes: a killed run keeps what is done
                 record = results[i] = _store(cache, *result)
             bar.update(1)
