@@ -25,6 +25,7 @@ import torch
 from ocp.control import driver
 from ocp.control.protocol import Program, Trajectory
 from ocp.model.closed_loop import closed_loop_function
+from ocp.model.frames import rotate_by
 from ocp.model.params import Config, ControllerParams
 from ocp.model.scenarios import Profile, disturbance
 from ocp.runtime import codegen
@@ -52,7 +53,7 @@ def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: 
     c, s = dn[1] / cfg.drive.V_g, dn[2] / cfg.drive.V_g  # the nominal grid's angle (rpb.inputs = 'dq')
 
     def to_dq(a: ca.SX, b: ca.SX) -> list[ca.SX]:
-        return [c * a + s * b, c * b - s * a] if dq else [a, b]
+        return list(rotate_by(a, b, c, -s)) if dq else [a, b]
 
     with torch.no_grad():
         m = model.ren.matrices()
@@ -86,7 +87,7 @@ def _ren_mlp(model: RpbModel, cfg: Config, eta: ca.SX, hat: ca.SX, x: ca.SX, d: 
     if cfg.rpb.window == "tolerant":
         u = sig * u  # exactly 0 while the window is shut (rpb.imc)
     if dq:
-        u = ca.vertcat(c * u[0] - s * u[1], s * u[0] + c * u[1])
+        u = ca.vertcat(*rotate_by(u[0], u[1], c, s))
     return u, x_next
 
 

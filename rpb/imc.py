@@ -51,8 +51,8 @@ import torch._functorch.config
 from torch import Tensor, nn
 
 from ocp.model.backends import NUMPY, TORCH
-from ocp.model.closed_loop import simulate, torch_rows
-from ocp.model.frames import rotation, sequences
+from ocp.model.closed_loop import I_A, I_B, i_g_norm, simulate, torch_rows
+from ocp.model.frames import rotate_by, rotation, sequences
 from ocp.model.loss import stage_loss, stage_terms
 from ocp.model.params import Config, ConfigError, ControllerParams, LossParams
 from ocp.model.per_unit import E_F, state_scale
@@ -123,7 +123,7 @@ def make_window(cfg: Config, shape: tuple[int, ...] = ()) -> "PaperWindow | Tole
 
 
 class PaperWindow:
-    """The window of the spec (the paper's), one measurement at a time.
+    """The paper's window (``docs/model.md``), one measurement at a time.
 
     ``sigma_t = 1`` where ``| |v_g,t| - V_g | > sigma_eps``; after that
     condition clears, ``sigma`` stays 1 until the next zero crossing of
@@ -282,12 +282,12 @@ def base_reference(cfg: Config, profiles: list[Profile], eta0: np.ndarray) -> np
     out = []
     for k, pr in enumerate(profiles):
         eta = simulate(cfg, eta0[:, k], disturbance(pr, cfg.drive), with_signals=False)["eta"][1:]
-        i_norm = np.hypot(eta[:, 2], eta[:, 3])
+        i_norm = i_g_norm(eta)
         v_low, i_high = eta[:, 1].min(), i_norm.max()
         if also_paper:
             other = simulate(paper, initial_state(paper, pr), disturbance(pr, cfg.drive), with_signals=False)["eta"]
             v_low = max(v_low, other[1:, 1].min())
-            i_high = min(i_high, np.hypot(other[1:, 2], other[1:, 3]).max())
+            i_high = min(i_high, i_g_norm(other[1:]).max())
         ones = np.ones_like(i_norm)
         out.append(np.stack([stage_loss(eta[:, 1], i_norm, cfg, NUMPY), v_low * ones, i_high * ones], axis=1))
     return np.stack(out, axis=2)
@@ -396,7 +396,7 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
             c, s = dn_t[1:2] / V_g, dn_t[2:3] / V_g
 
             def to_dq(v: Tensor) -> Tensor:
-                return torch.cat([c * v[0:1] + s * v[1:2], c * v[1:2] - s * v[0:1]], dim=0)
+                return torch.cat(rotate_by(v[0:1], v[1:2], c, -s), dim=0)
 
             i_dq, v_dq, ph = to_dq(eta[2:4]), to_dq(d_t[1:3]), eta - hat
             p_hat = torch.cat([ph[0:2], to_dq(ph[2:4]), ph[4:]], dim=0)
@@ -411,13 +411,13 @@ def make_step(cfg: Config, compile: bool = False, dtype: torch.dtype = torch.flo
         if gate:
             u = u * sig_t  # rpb.window = 'tolerant': exactly 0 while the window is shut
         if dq:
-            u = torch.cat([c * u[0:1] - s * u[1:2], s * u[0:1] + c * u[1:2]], dim=0)
+            u = torch.cat(rotate_by(u[0:1], u[1:2], c, s), dim=0)
         # plant and internal model in one batched call on rows of 2B: same state and u, real vs nominal
         # grid; feature-major throughout, so the rows stay contiguous and nothing is transposed
         rows = torch_rows(torch.cat([eta, eta], 1).unbind(0), torch.cat([u, u], 1).unbind(0),
                           torch.cat([d_t, dn_t], 1).unbind(0), cfg)
         eta_next, hat_next = torch.stack(rows).chunk(2, dim=1)
-        i_norm = norm2(TORCH, eta_next[2], eta_next[3])
+        i_norm = norm2(TORCH, eta_next[I_A], eta_next[I_B])
         nom, bv, bi = stage_terms(eta_next[1], i_norm, unit, TORCH)
         terms = (weights[0] * nom, weights[1] * bv, weights[2] * bi)
         if ref_t is not None:

@@ -8,7 +8,7 @@ of the 300 faults, give three Adam steps per epoch). The learning rate is ``trai
 or, with ``train.lr_schedule = 'cosine'``, decays from it to ``train.lr_min``
 over the Adam steps of the ``train.epochs`` the run was started with
 (:func:`learning_rate`; epochs added by a resume beyond them run at
-``lr_min``). The loss is the spec's, the mean
+``lr_min``). The loss is that of ``docs/model.md``, the mean
 over steps 1..T and samples (:mod:`ocp.model.loss`). After every epoch the
 controller is validated on the first ``train.n_val`` held-out faults (never
 on training faults) and the best one so far is written to ``best.safetensors``.

@@ -419,7 +419,7 @@ class _Sparse:
         return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
 
     def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
-        cfg, n, r = self.cfg, self.n, self.cfg.rti
+        n, r = self.n, self.cfg.rti
         q = self._split(mem)
         Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
         dz0 = z0 - Z[:, 0]
@@ -514,7 +514,7 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     # feedback
     form = _Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else _Condensed(cfg, lay)
     Zb, Ub, du, dz, viol = form.feedback(mem[:size], z0)
-    i_meas = ca.sqrt(eta[I_A] ** 2 + eta[I_B] ** 2) / cfg.drive.i_max
+    i_meas = norm2(CASADI, eta[I_A], eta[I_B]) / cfg.drive.i_max
     # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
     trusted = i_meas <= ca.if_else(mem[size] > 0.5, cfg.rti.trust_release, cfg.rti.trust_i)
     ok = ca.logic_and(viol <= _FEAS_TOL, trusted)  # false for NaN too

@@ -1,6 +1,6 @@
 """The closed loop (plant + PI cascade) on each backend, and fast CasADi simulation.
 
-State order (spec): ``eta = [w, v_dc, i_a, i_b, xi_w, i_dc, xi_d, xi_q, e_f, i_f]``;
+State order (``docs/model.md``): ``eta = [w, v_dc, i_a, i_b, xi_w, i_dc, xi_d, xi_q, e_f, i_f]``;
 disturbance ``d = [tau_l, v_g_alpha, v_g_beta]``; rPB offset ``u = [u_a, u_b]``.
 """
 

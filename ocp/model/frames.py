@@ -12,7 +12,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["rotate", "rotation", "rotate_currents", "sequences"]
+__all__ = ["rotate", "rotate_by", "rotation", "rotate_currents", "sequences"]
 
 
 def _cos_sin(angle: Any) -> tuple[Any, Any]:
@@ -29,7 +29,12 @@ def rotate(a: Any, b: Any, angle: Any) -> tuple[Any, Any]:
     a, b : the alpha and beta components (floats, arrays of one shape, or CasADi expressions)
     angle : rad, a float or an array broadcasting against ``a`` and ``b``
     """
-    c, s = _cos_sin(angle)
+    return rotate_by(a, b, *_cos_sin(angle))
+
+
+def rotate_by(a: Any, b: Any, c: Any, s: Any) -> tuple[Any, Any]:
+    """``R [a, b]`` for the rotation whose cosine and sine are ``c`` and ``s`` (e.g. a unit vector's components;
+    ``(c, -s)`` rotates back): floats, arrays, torch tensors or CasADi expressions alike."""
     return c * a - s * b, s * a + c * b
 
 

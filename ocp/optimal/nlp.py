@@ -75,7 +75,6 @@ the exact model gives the *smoothing gap*. It is 10-30x slower than ``plant``.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
