@@ -39,7 +39,7 @@ from compare.run.scenarios import family
 from ocp.control import driver
 from ocp.control.cascades import Cascade
 from ocp.control.mpc import Mpc
-from ocp.control.mpc_rti import Rti
+from ocp.control.rti.controller import Rti
 from ocp.model.metrics import step_time_summary, trajectory_metrics
 from ocp.model.params import Config
 from ocp.model.steady_state import operating_point

@@ -136,16 +136,20 @@ def spawn(fn: Callable[..., Any], nproc: int, *args: Any, **kwargs: Any) -> None
     procs = [ctx.Process(target=_child, args=(rank, nproc, port, os.getpid(), pipes[rank][1], fn, args, kwargs),
                          name=f"afe-train-{rank}") for rank in range(nproc)]
     ours: set[int] = set()  # the ranks this process killed (not the cause of a failure)
+    # the ranks that ended, by their sentinels: a process's exit status can be gone (reaped elsewhere) while
+    # its sentinel still says it ended, and waiting on the status alone would then never end
+    ended: set[int] = set()
     try:
         for p in procs:
             p.start()
-        while any(p.exitcode is None for p in procs) and all(p.exitcode in (None, 0) for p in procs):
-            multiprocessing.connection.wait([p.sentinel for p in procs if p.exitcode is None])
+        while len(ended) < nproc and all(p.exitcode in (None, 0) for p in procs):
+            live = {p.sentinel: rank for rank, p in enumerate(procs) if rank not in ended}
+            ended.update(live[s] for s in multiprocessing.connection.wait(list(live)))
             for p in procs:
                 p.join(0)
     finally:
         for rank, p in enumerate(procs):
-            if p.pid is not None and p.exitcode is None:
+            if p.pid is not None and p.exitcode is None and rank not in ended:
                 ours.add(rank)
                 p.terminate()
         for rank in ours:

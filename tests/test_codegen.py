@@ -17,7 +17,7 @@ from ocp.runtime import codegen, stored
 
 from ocp.model import steady_state
 from ocp.control import driver
-from ocp.control.mpc_rti import Rti
+from ocp.control.rti.controller import Rti
 from ocp.model.scenarios import phase_drop
 
 pytestmark = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler")

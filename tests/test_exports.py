@@ -10,7 +10,7 @@ import pytest
 
 from ocp.runtime.exports import public_names
 
-PACKAGES = ("ocp.model", "ocp.analysis", "ocp.control", "ocp.optimal", "ocp.runtime", "compare.run",
+PACKAGES = ("ocp.model", "ocp.analysis", "ocp.control", "ocp.control.rti", "ocp.optimal", "ocp.runtime", "compare.run",
             "compare.report")
 
 

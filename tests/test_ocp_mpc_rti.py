@@ -8,7 +8,8 @@ import pytest
 from ocp.runtime import codegen
 from ocp.model.metrics import trajectory_metrics
 from ocp.control import driver
-from ocp.control.mpc_rti import Rti, rti_functions
+from ocp.control.rti.controller import Rti
+from ocp.control.rti.phases import rti_functions
 from ocp.model.params import ConfigError, RtiParams
 from ocp.model.scenarios import phase_drop
 
@@ -172,7 +173,7 @@ def test_the_terminal_cost_is_the_cost_to_go_of_the_linearised_cascade(cfg):
     """``rti.terminal_weight``: P = L'L solves A'PA - P + Q = 0 (A the dq closed loop per unit, Q the v_dc stage
     cost); the steady state it measures from follows the load (true steady states within 2e-3 per unit)."""
     from ocp.analysis.linearize import linearize_dq
-    from ocp.control.mpc_rti import terminal_cost
+    from ocp.control.rti.qp import terminal_cost
     from ocp.model.per_unit import state_scale
     from ocp.model.steady_state import operating_point
 

@@ -40,7 +40,7 @@ def test_the_code_of_a_result_is_its_module_and_every_project_module_it_imports(
     assert {"ocp/model/steady_state.py", "ocp/model/plant.py", "ocp/model/closed_loop.py", "ocp/model/params.py"} <= op
     assert "ocp/optimal/nlp.py" not in op and "ocp/analysis/figures.py" not in op  # not what it is computed with
     bound = set(stored.module_sources(bounds.SOURCES))
-    assert op | {"ocp/optimal/bounds.py", "ocp/optimal/nlp.py"} <= bound and "ocp/control/mpc_rti.py" not in bound
+    assert op | {"ocp/optimal/bounds.py", "ocp/optimal/nlp.py"} <= bound and "ocp/control/rti/qp.py" not in bound
 
 
 def test_a_model_code_change_recomputes_the_operating_point_and_the_bound(cfg, code_copy, tmp_path, monkeypatch):

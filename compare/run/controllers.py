@@ -254,9 +254,9 @@ register(Controller("mpc", "ocp.control.mpc:make_mpc", "NMPC (Ipopt, causal)", (
 register(Controller("mpc-oracle", "ocp.control.mpc:make_mpc_oracle", "NMPC (Ipopt, oracle)", (("color", "tab:red"),),
                     costly=True, kind="nmpc", causal=False))
 register(Controller("ocp", "ocp.optimal.bounds", "OCP bound", (("color", "k"), ("ls", "--")), kind="bound", causal=False))
-register(Controller("mpc-rti", "ocp.control.mpc_rti:make_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),),
+register(Controller("mpc-rti", "ocp.control.rti.controller:make_mpc_rti", "NMPC (RTI, causal)", (("color", "tab:purple"),),
                     options=("path",), kind="nmpc", realtime=True))
-register(Controller("mpc-rti-oracle", "ocp.control.mpc_rti:make_mpc_rti_oracle", "NMPC (RTI, oracle)",
+register(Controller("mpc-rti-oracle", "ocp.control.rti.controller:make_mpc_rti_oracle", "NMPC (RTI, oracle)",
                     (("color", "tab:brown"),), options=("path",), kind="nmpc", causal=False, realtime=True))
 # classical baselines beyond the paper's gains (ocp.control.cascades)
 register(Controller("pi-ff", "ocp.control.cascades:make_pi_ff", "PI + load-power feedforward",

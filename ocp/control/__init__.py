@@ -1,5 +1,6 @@
 """Controllers: the controller interface and the one closed-loop driver, the PI cascades as controllers, the
-Ipopt NMPC, the real-time-iteration NMPC and the causal grid-voltage predictor they share.
+Ipopt NMPC, the real-time-iteration NMPC (the sub-package :mod:`ocp.control.rti`) and the causal
+grid-voltage predictor the NMPCs share.
 """
 
 from ocp.runtime.exports import lazy_exports

@@ -452,13 +452,13 @@ RTI_QP_SOLVERS = ("daqp", "qpoases", "osqp", "proxqp", "piqp", "qrqp", "highs", 
 
 @dataclass(frozen=True)
 class RtiParams(_Section):
-    """Real-time-iteration NMPC (``mpc-rti``, :mod:`ocp.control.mpc_rti`)."""
+    """Real-time-iteration NMPC (``mpc-rti``, :mod:`ocp.control.rti`)."""
 
     _section = "rti"
     horizon: int = _f(10, "posint", "prediction steps (multiple shooting)")
     terminal_weight: float = _f(0.0, "nonneg", "weight of the terminal cost: the v_dc cost-to-go of the cascade "
                                 "alone (u = 0) from the last predicted state, linearised at its steady state "
-                                "(discrete Lyapunov equation, ocp.control.mpc_rti.terminal_cost); 0: none")
+                                "(discrete Lyapunov equation, ocp.control.rti.qp.terminal_cost); 0: none")
     qp_solver: str = _f("daqp", "str", "QP solver: hpipm on the sparse QP, the others on the condensed one: "
                         + ", ".join(RTI_QP_SOLVERS))
     u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")

@@ -1,0 +1,361 @@
+"""The QP of one real-time iteration: the per-unit closed-loop model, its linearisation along a guess, the
+condensed QP (dense, :class:`Condensed`) or the multiple-shooting QP in its stage structure (:class:`Sparse`),
+and the optional terminal cost (:func:`terminal_cost`). :mod:`ocp.control.rti` describes the method."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from ocp.control.grid_predictor import predicted_step
+from ocp.model.backends import CASADI
+from ocp.model.closed_loop import I_A, I_B, K_MRAW, step
+from ocp.model.params import Config
+from ocp.model.per_unit import state_scale
+from ocp.model.pi_cascade import norm2
+
+__all__ = ["NX", "NU", "FEAS_TOL", "SPARSE", "NO_CODEGEN", "LIBS", "next_state", "predicted", "Layout", "terminal_cost",
+           "frame", "Condensed", "Sparse"]
+
+NX, NU, NS = 10, 2, 2
+#: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
+_BIG = 1e3
+#: largest constraint violation of an accepted QP solution (per unit)
+FEAS_TOL = 1e-4
+#: QP solvers of the uncondensed (sparse, stage-structured) QP; the others get the condensed one
+SPARSE = ("hpipm",)
+#: QP solvers whose CasADi interface cannot be code generated: they run on the Python path
+NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs", "hpipm")  # hpipm: its generated code fails here (below)
+#: shared libraries of the CasADi wheel a generated QP call links against
+LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": ()}
+
+
+def _per_unit_step(cfg: Config) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
+    """Symbols ``z, u, d``, the per-unit next state ``z_next`` and ``m = |m_b + u| / m_max`` of one step."""
+    sc = state_scale(cfg)
+    z, u, d = ca.SX.sym("z", NX), ca.SX.sym("u", NU), ca.SX.sym("d", 3)
+    eta = z * ca.DM(sc)
+    nxt, sig = step([eta[i] for i in range(NX)], [u[0], u[1]], [d[0], d[1], d[2]], cfg, CASADI)
+    return z, u, d, ca.vertcat(*nxt) / ca.DM(sc), sig[K_MRAW] / cfg.drive.m_max
+
+
+@lru_cache(maxsize=8)
+def _stage(cfg: Config) -> ca.Function:
+    """SX ``stage(z, u, d) -> (z_next, A, B, m, Jm_z, Jm_u)`` in per-unit states; ``m = |m_b + u| / m_max``."""
+    z, u, d, zn, m = _per_unit_step(cfg)
+    return ca.Function("rti_stage", [z, u, d],
+                       [zn, ca.jacobian(zn, z), ca.jacobian(zn, u), m, ca.jacobian(m, z), ca.jacobian(m, u)])
+
+
+@lru_cache(maxsize=8)
+def next_state(cfg: Config) -> ca.Function:
+    """SX ``next(z, u, d) -> z_next`` in per-unit states (the first output of :func:`_stage` alone)."""
+    z, u, d, zn, _ = _per_unit_step(cfg)
+    return ca.Function("rti_next", [z, u, d], [zn])
+
+
+@lru_cache(maxsize=8)
+def _current(cfg: Config) -> ca.Function:
+    """SX ``current(z) -> (|i_g| / i_max, its gradient (1, 10))``."""
+    sc = state_scale(cfg)
+    z = ca.SX.sym("z", NX)
+    i_pu = norm2(CASADI, z[I_A] * sc[I_A], z[I_B] * sc[I_B]) / cfg.drive.i_max
+    return ca.Function("rti_current", [z], [i_pu, ca.jacobian(i_pu, z)])
+
+
+def predicted(cfg: Config, s: ca.MX, n: int) -> ca.MX:
+    """(3, n) causal prediction on steps ``t .. t+n-1`` from the sequence estimate ``s`` (5) of
+    :mod:`ocp.control.grid_predictor` (its one formula, :func:`~ocp.control.grid_predictor.predicted_step`)."""
+    return ca.horzcat(*[ca.vertcat(*predicted_step(s, k, cfg)) for k in range(n)])
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Offsets of the parts of ``mem``: the guess ``Z`` (10, N+1), ``U`` (2, N) and the QP data."""
+
+    n: int
+
+    @property
+    def nv(self) -> int:
+        return (NU + NS) * self.n
+
+    @property
+    def nc(self) -> int:
+        return 3 * self.n
+
+    def parts(self) -> list[tuple[str, tuple[int, int]]]:
+        n, nv, nc = self.n, self.nv, self.nc
+        return [("Z", (NX, n + 1)), ("U", (NU, n)), ("H", (nv, nv)), ("g0", (nv, 1)), ("Gx", (nv, NX)),
+                ("A", (nc, nv)), ("b0", (nc, 1)), ("Ax", (nc, NX)), ("Phi", (NX * n, NX)),
+                ("Gam", (NX * n, NU * n)), ("c", (NX * n, 1))]
+
+    @property
+    def size(self) -> int:
+        return sum(r * c for _, (r, c) in self.parts())
+
+    def split(self, mem: ca.MX) -> dict[str, ca.MX]:
+        out, k = {}, 0
+        for name, (r, c) in self.parts():
+            out[name] = ca.reshape(mem[k:k + r * c], r, c)
+            k += r * c
+        return out
+
+    def join(self, parts: dict[str, ca.MX]) -> ca.MX:
+        return ca.vertcat(*[ca.vec(ca.densify(parts[name])) for name, _ in self.parts()])
+
+
+@lru_cache(maxsize=8)
+def terminal_cost(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The terminal cost ``|L (T z_N - z_eq(tau_l))|^2`` in per-unit states: ``(L (10, 10), z_eq (10,), S (10,))``.
+
+    The v_dc cost-to-go of the cascade alone (``u = 0``) from the last predicted state: with ``A`` the
+    closed loop linearised at its steady state in the grid's dq frame (:func:`ocp.analysis.linearize.linearize_dq`,
+    per unit) and ``Q = alpha_nom c' c`` the stage cost of v_dc, ``P = sum_k (A')^k Q A^k`` solves the
+    discrete Lyapunov equation ``A' P A - P + Q = 0`` (``control.dlyap``), ``P = L' L``. ``T`` rotates the
+    grid currents into the frame of the predicted positive sequence; the steady state at the load torque
+    ``tau_l`` (N m) is ``z_eq + S (tau_l - tau_nominal)`` (the linearisation's own; within 2e-3 per unit of
+    the true steady states between 0.3 and 1 tau_max). It prices the slow drift of the cascade's integrators,
+    which the horizon does not see, at what it will cost once ``u`` returns to zero.
+    """
+    import control as ct
+
+    from ocp.analysis.linearize import linearize_dq
+
+    lin = linearize_dq(cfg)
+    sc = state_scale(cfg)
+    a_pu = lin.A * sc[None, :] / sc[:, None]
+    c = np.zeros((1, NX))
+    c[0, 1] = sc[1] / cfg.drive.v_ref
+    P = np.asarray(ct.dlyap(a_pu.T, cfg.loss.alpha_nom * c.T @ c))
+    lam, vec = np.linalg.eigh(0.5 * (P + P.T))
+    L = np.sqrt(np.clip(lam, 0.0, None))[:, None] * vec.T
+    S = np.linalg.solve(np.eye(NX) - lin.A, lin.column("tau_l")) / sc
+    return L, lin.z / sc, S
+
+
+def _terminal_rows(cfg: Config, frame: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """``(L T, L z_eq(tau_l))`` of the terminal residual ``L (T z_N - z_eq)``; ``frame = [cos, sin, tau_l]``."""
+    L, z_eq, S = terminal_cost(cfg)
+    c, s_ = frame[0], frame[1]
+    T = ca.MX.eye(NX)
+    T[2, 2], T[2, 3], T[3, 2], T[3, 3] = c, s_, -s_, c
+    return ca.mtimes(ca.DM(L), T), ca.mtimes(ca.DM(L), ca.DM(z_eq) + ca.DM(S) * (frame[2] - cfg.drive.tau_l))
+
+
+def frame(cfg: Config, s: ca.MX, k: int) -> ca.MX:
+    """``[cos, sin, tau_l]`` of the positive sequence of the estimate ``s`` (5) ``k`` steps later."""
+    tau, a, b = predicted_step(ca.vertcat(s[:3], 0.0, 0.0), k, cfg)
+    norm = ca.fmax(ca.sqrt(a * a + b * b), 1.0)
+    return ca.vertcat(a / norm, b / norm, tau)
+
+
+def _prepare(cfg: Config, lay: Layout, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> dict[str, ca.MX]:
+    """Linearise along the guess ``Z`` (10, N+1), ``U`` (2, N) under ``D`` (3, N) and condense the QP;
+    ``frame`` (3): the terminal cost's ``[cos, sin]`` of the positive sequence at step N and ``tau_l``."""
+    n, p, w, r = lay.n, cfg.drive, cfg.loss, cfg.rti
+    sc1 = state_scale(cfg)[1] / p.v_ref  # v (per unit of v_ref) per unit of z[1]
+    zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
+    ip, Jiz = _current(cfg).map(n)(Z[:, 1:])
+    a = zn - Z[:, 1:]  # shooting defects
+    phi, gam, c = ca.MX.eye(NX), ca.MX(NX, NU * n), ca.MX(NX, 1)
+    rows_u, rows_x, rows_b, phis, gams, cs = [], [], [], [], [], []
+    rv_u, rv_x, rv_b = [], [], []
+    for k in range(n):
+        # |m_b + u| at stage k, in (dz_k, du_k)
+        jmz = Jmz[:, NX * k:NX * (k + 1)]
+        e_u = ca.horzcat(ca.MX(1, NU * k), Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NU * (n - k - 1)))
+        m_row = (ca.mtimes(jmz, gam) + e_u, ca.mtimes(jmz, phi), m[k] + ca.mtimes(jmz, c))
+        Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
+        head = [ca.mtimes(Ak, gam[:, :NU * k])] if k else []
+        gam = ca.horzcat(*head, Bk, ca.MX(NX, NU * (n - k - 1)))
+        phi = ca.mtimes(Ak, phi)
+        c = ca.mtimes(Ak, c) + a[:, k]
+        phis.append(phi), gams.append(gam), cs.append(c)
+        # v_dc and |i_g| at state k+1
+        jiz = Jiz[:, NX * k:NX * (k + 1)]
+        v_bar = Z[1, k + 1] * sc1
+        rv_u.append(sc1 * gam[1, :]), rv_x.append(sc1 * phi[1, :]), rv_b.append(v_bar + sc1 * c[1])
+        i_row = (ca.mtimes(jiz, gam), ca.mtimes(jiz, phi), ip[k] + ca.mtimes(jiz, c))
+        rows_u += [sc1 * gam[1, :], i_row[0], m_row[0]]
+        rows_x += [sc1 * phi[1, :], i_row[1], m_row[1]]
+        rows_b += [v_bar + sc1 * c[1], i_row[2], m_row[2]]
+    # slack columns: per stage [s_v, s_i]; rows per stage [v + s_v, i - s_i, m]
+    a_s = ca.DM.zeros(lay.nc, NS * n)
+    for k in range(n):
+        a_s[3 * k, NS * k], a_s[3 * k + 1, NS * k + 1] = 1.0, -1.0
+    A_qp = ca.horzcat(ca.vertcat(*rows_u), ca.sparsify(a_s))
+    # Gauss-Newton Hessian and gradient (the QP minimises 1/2 x'Hx + g'x)
+    sq = np.sqrt(w.alpha_nom)
+    Ru, Rx, R0 = sq * ca.vertcat(*rv_u), sq * ca.vertcat(*rv_x), sq * (ca.vertcat(*rv_b) - 1.0)
+    if r.terminal_weight > 0:  # z_N = Z_N + Phi_N dz_0 + Gam_N du + c_N
+        lt, target = _terminal_rows(cfg, frame)
+        st = np.sqrt(r.terminal_weight)
+        Ru = ca.vertcat(Ru, st * ca.mtimes(lt, gam))
+        Rx = ca.vertcat(Rx, st * ca.mtimes(lt, phi))
+        R0 = ca.vertcat(R0, st * (ca.mtimes(lt, Z[:, n] + c) - target))
+    u_vec = ca.vec(U)
+    h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * ca.MX.eye(NU * n))
+    h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_i], n)))
+    H = ca.diagcat(h_uu, ca.sparsify(h_ss))
+    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * u_vec), ca.DM(np.tile([0.0, r.i_penalty], n)))
+    Gx = ca.vertcat(2 * ca.mtimes(Ru.T, Rx), ca.MX(NS * n, NX))
+    return {"Z": Z, "U": U, "H": H, "g0": g0, "Gx": Gx, "A": A_qp, "b0": ca.vertcat(*rows_b),
+            "Ax": ca.vertcat(*rows_x), "Phi": ca.vertcat(*phis), "Gam": ca.vertcat(*gams), "c": ca.vertcat(*cs)}
+
+
+def _qp_solver(cfg: Config, lay: Layout) -> ca.Function:
+    r = cfg.rti
+    h_sp = ca.Sparsity.dense(lay.nv, lay.nv)
+    a_sp = ca.Sparsity.dense(lay.nc, lay.nv)
+    quiet: dict[str, dict[str, Any]] = {
+        "qpoases": {"printLevel": "none"}, "osqp": {"osqp": {"verbose": False}},
+        "highs": {"highs": {"output_flag": False}}, "proxqp": {"proxqp": {"verbose": False}},
+        "piqp": {"piqp": {"verbose": False}},
+        "qrqp": {"print_iter": False, "print_header": False, "print_info": False}}
+    opts: dict[str, Any] = {"error_on_fail": False, **quiet.get(r.qp_solver, {})}
+    return ca.conic("rti_qp", r.qp_solver, {"h": h_sp, "a": a_sp}, opts)
+
+
+def _bounds(cfg: Config, lay: Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, ca.MX]:
+    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``."""
+    p, r, n = cfg.drive, cfg.rti, lay.n
+    lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
+    ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, r.m_limit], n))
+    u_vec = ca.vec(U)
+    lbx = ca.vertcat(-r.u_max - u_vec, ca.DM(np.tile([-_BIG, 0.0], n)))
+    ubx = ca.vertcat(r.u_max - u_vec, ca.DM(np.tile([_BIG, _BIG], n)))
+    return lb, ub, lbx, ubx
+
+
+class Condensed:
+    """The condensed QP in ``[du, s]`` (dense solvers): ``mem`` = guess and the data of :func:`_prepare`."""
+
+    def __init__(self, cfg: Config, lay: Layout):
+        self.cfg, self.lay, self.size = cfg, lay, lay.size
+        self.extra = ca.MX(0, 1)
+
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> ca.MX:
+        return self.lay.join(_prepare(self.cfg, self.lay, Z, U, D, frame))
+
+    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``."""
+        n, q = self.lay.n, self.lay.split(mem)
+        dz0 = z0 - q["Z"][:, 0]
+        lb, ub, lbx, ubx = _bounds(self.cfg, self.lay, q["U"])
+        shift = q["b0"] + ca.mtimes(q["Ax"], dz0)
+        lba, uba = lb - shift, ub - shift
+        sol = _qp_solver(self.cfg, self.lay)(h=q["H"], g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba,
+                                             uba=uba, lbx=lbx, ubx=ubx)
+        x = sol["x"]
+        ax = ca.mtimes(q["A"], x)
+        viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
+        dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
+        return q["Z"], q["U"], ca.reshape(x[:NU * n], NU, n), ca.horzcat(dz0, ca.reshape(dz, NX, n)), viol
+
+
+class Sparse:
+    """The uncondensed QP of multiple shooting, in the stage order HPIPM reads.
+
+    Variables ``[x_0, w_0, x_1, w_1, ..., x_N]`` with ``x_k = dz_k`` (10) and ``w_k = [du_k (2), s_v,
+    s_i]`` (the slacks of the state ``k+1``, so that the last stage has no input); per stage ``k < N``
+    the 10 dynamics rows ``A_k x_k + B_k du_k - x_{k+1} = -a_k`` and the 3 rows of the condensed QP
+    written in ``(x_k, w_k)``: v_dc and |i_g| at ``k+1`` through the linearised step, ``|m_b + u|``
+    at ``k``. ``x_0`` is fixed to the measured deviation by its bounds. ``mem`` holds the guess and
+    the nonzeros of the QP's matrices (their sparsity is fixed). No condensing: the preparation is
+    the stage linearisation alone; the QP solver exploits the stage structure.
+    """
+
+    NW = NU + NS
+
+    def __init__(self, cfg: Config, n: int):
+        self.cfg, self.n = cfg, n
+        self.extra = ca.MX(0, 1)
+        Z, U, D = ca.MX.sym("Z", NX, n + 1), ca.MX.sym("U", NU, n), ca.MX.sym("D", 3, n)
+        H, g, A, lba, uba = self._qp(Z, U, D)
+        self.sp_h, self.sp_a = H.sparsity(), A.sparsity()
+        self.parts = [("Z", NX * (n + 1)), ("U", NU * n), ("H", H.nnz()), ("g", g.numel()), ("A", A.nnz()),
+                      ("lba", lba.numel()), ("uba", uba.numel())]
+        self.size = sum(k for _, k in self.parts)
+
+    @property
+    def nw(self) -> int:
+        return NX * (self.n + 1) + self.NW * self.n
+
+    def _qp(self, Z: ca.MX, U: ca.MX, D: ca.MX) -> tuple[ca.MX, ...]:
+        cfg, n, nw_k = self.cfg, self.n, NX + self.NW
+        p, w, r = cfg.drive, cfg.loss, cfg.rti
+        sc1 = state_scale(cfg)[1] / p.v_ref
+        zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
+        ip, Jiz = _current(cfg).map(n)(Z[:, 1:])
+        a = zn - Z[:, 1:]
+        e1 = ca.DM.zeros(1, NX)
+        e1[1] = sc1
+        q_x = 2 * w.alpha_nom * ca.mtimes(e1.T, e1)
+        h_w = ca.diag(ca.DM([2 * (r.u_weight + r.levenberg)] * NU + [2 * w.alpha_v, 2 * w.alpha_i]))
+        blocks, grads, rows, lbs, ubs = [], [], [], [], []
+        for k in range(n):
+            blocks += [q_x if k else ca.DM(NX, NX), h_w]
+            v_bar = Z[1, k] * sc1
+            grads += [2 * w.alpha_nom * (v_bar - 1.0) * e1.T if k else ca.DM.zeros(NX),
+                      ca.vertcat(2 * r.u_weight * U[:, k], 0.0, r.i_penalty)]
+            Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
+            jiz, jmz = Jiz[:, NX * k:NX * (k + 1)], Jmz[:, NX * k:NX * (k + 1)]
+            x_blk = ca.vertcat(Ak, sc1 * Ak[1, :], ca.mtimes(jiz, Ak), jmz)
+            w_blk = ca.vertcat(ca.horzcat(Bk, ca.MX(NX, NS)), ca.horzcat(sc1 * Bk[1, :], 1.0, ca.MX(1, 1)),
+                               ca.horzcat(ca.mtimes(jiz, Bk), ca.MX(1, 1), -1.0),
+                               ca.horzcat(Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NS)))
+            nxt_blk = ca.vertcat(-ca.DM.eye(NX), ca.DM(3, NX))
+            rows.append(ca.horzcat(ca.MX(NX + 3, nw_k * k), x_blk, w_blk, nxt_blk,
+                                   ca.MX(NX + 3, nw_k * (n - k - 1))))
+            v_next, i_next = Z[1, k + 1] * sc1, ip[k]
+            const = ca.vertcat(-a[:, k], -(v_next + sc1 * a[1, k]), -(i_next + ca.mtimes(jiz, a[:, k])), -m[k])
+            lbs.append(const + ca.vertcat(ca.DM.zeros(NX), 1.0 - p.band, -_BIG, -_BIG))
+            ubs.append(const + ca.vertcat(ca.DM.zeros(NX), 1.0 + p.band, r.i_limit, r.m_limit))
+        blocks.append(q_x)
+        v_bar = Z[1, n] * sc1
+        grads.append(2 * w.alpha_nom * (v_bar - 1.0) * e1.T)
+        H = ca.diagcat(*[ca.MX(b) for b in blocks])
+        return H, ca.vertcat(*grads), ca.vertcat(*rows), ca.vertcat(*lbs), ca.vertcat(*ubs)
+
+    def _split(self, mem: ca.MX) -> dict[str, ca.MX]:
+        out, k = {}, 0
+        for name, size in self.parts:
+            out[name] = mem[k:k + size]
+            k += size
+        return out
+
+    def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> ca.MX:
+        """The QP data along the guess (``frame``, of the terminal cost, unused: no terminal cost here)."""
+        H, g, A, lba, uba = self._qp(Z, U, D)
+        return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
+
+    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        n, r = self.n, self.cfg.rti
+        q = self._split(mem)
+        Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
+        dz0 = z0 - Z[:, 0]
+        big = ca.DM.ones(NX) * _BIG
+        lbx, ubx = [dz0], [dz0]
+        for k in range(n):
+            lbx += [ca.vertcat(-r.u_max - U[:, k], -_BIG, 0.0), -big]
+            ubx += [ca.vertcat(r.u_max - U[:, k], _BIG, _BIG), big]
+        lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
+        H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
+        opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
+                "inf": _BIG, "hpipm": {"iter_max": 30}}
+        sol = ca.conic("rti_qp", "hpipm", {"h": self.sp_h, "a": self.sp_a}, opts)(
+            h=H, g=q["g"], a=A, lba=q["lba"], uba=q["uba"], lbx=lbx, ubx=ubx)
+        x = sol["x"]
+        ax = ca.mtimes(A, x)
+        viol = ca.mmax(ca.vertcat(ax - q["uba"], q["lba"] - ax, x - ubx, lbx - x))
+        # the largest multiplier is an output of the step: HPIPM in an MX Function crashes when its
+        # multipliers are not used
+        self.extra = ca.mmax(ca.fabs(ca.vertcat(sol["lam_a"], sol["lam_x"])))
+        nw_k = NX + self.NW
+        xs = [x[nw_k * k:nw_k * k + NX] for k in range(n + 1)]
+        du = [x[nw_k * k + NX:nw_k * k + NX + NU] for k in range(n)]
+        return Z, U, ca.horzcat(*du), ca.horzcat(*xs), viol
