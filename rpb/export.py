@@ -148,18 +148,12 @@ class RpbController:
         self._window = make_window(self.cfg)
         self._sigma = np.zeros(profile.steps)
         self._t = 0
-        self._first: list[np.ndarray] = []
-        self._inputs: list[list[np.ndarray]] = []
 
     def step(self, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
         """``u`` (2,) from the measured state and disturbance; the internal model steps with it."""
         t, sigma = self._t, float(self._window.update(d[1:3]))
         self._sigma[t] = sigma
         self._t += 1
-        if t == 0:  # what the C program needs: the first call's inputs, then those not carried
-            self._first = [eta, self._hat, self._x, d, self._d_nom[0], np.array([sigma])]
-        else:
-            self._inputs.append([eta, d, self._d_nom[t], np.array([sigma])])
         if self._cf is None:
             u, self._x, self._hat = (np.asarray(v).ravel() for v in
                                      self._f(eta, self._hat, self._x, d, self._d_nom[t], sigma))
@@ -175,12 +169,15 @@ class RpbController:
         """``sigma`` (T,): the window at each step."""
         return {"sigma": self._sigma}
 
-    def program(self) -> Program | None:
-        """The run's controller calls (the REN state and the model's prediction carried), for timing in a C
-        program; None off the C path."""
-        if not self.in_c or not self._first:
+    def program(self, traj: Trajectory) -> Program | None:
+        """The run's controller calls (the REN state and the model's prediction carried from ``hat_0 = eta_0``
+        and a zero REN state), for timing in a C program; None off the C path."""
+        if not self.in_c:
             return None
-        return Program(function=self._f, first=self._first, inputs=self._inputs, carry=[(1, 2), (2, 1)], libs=())
+        eta, d, dn, sigma = traj["eta"], traj["d"], self._d_nom, traj["sigma"][:, None]
+        return Program(function=self._f, first=[eta[0], eta[0], np.zeros(self.n), d[0], dn[0], sigma[0]],
+                       inputs=[[eta[t], d[t], dn[t], sigma[t]] for t in range(1, len(d))], carry=[(1, 2), (2, 1)],
+                       libs=())
 
 
 def make_rpb(cfg: Config, *, checkpoint: str | Path | None = None, model: RpbModel | None = None,

@@ -18,7 +18,7 @@ prediction ``hat_t`` (``hat_0 = eta_0``, the known initial state):
   ``tau_l`` (the other component of d), ``v_dc`` and ``i_g``.
 - ``u_t = M_2 * M_inf`` elementwise, the offset added to the base modulation
   before the saturation (the ``u`` input of :mod:`ocp.model.closed_loop`). With
-  ``rpb.window = 'tolerant'`` (:func:`tolerant_window`) ``u_t = sigma_t M_2 M_inf``:
+  ``rpb.window = 'tolerant'`` (:class:`TolerantWindow`) ``u_t = sigma_t M_2 M_inf``:
   the paper gates only the REN's measured inputs, so any residual ``p_hat``
   that the internal model does not explain (a plant off the model, a healthy
   grid off nominal) reaches ``u`` through the REN while the window is shut;
@@ -39,7 +39,6 @@ per-unit base of each state.
 
 from __future__ import annotations
 
-import dataclasses
 import gc
 from collections import deque
 from dataclasses import dataclass
@@ -63,8 +62,8 @@ from ocp.model.steady_state import initial_state
 from .mlp import BoundedMLP, mlp_forward
 from .ren import ContractingREN, L2GainREN, RenMatrices, ren_step
 
-__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "make_window", "PaperWindow", "TolerantWindow", "paper_window", "sequence_estimate",
-           "tolerant_window", "RpbModel", "Batch", "compares_to_base", "base_reference",
+__all__ = ["N_REN_IN", "N_MLP_IN", "REN_MEASURED", "MLP_INPUTS", "state_base", "input_scale", "window", "make_window", "PaperWindow", "TolerantWindow", "sequence_estimate",
+           "RpbModel", "Batch", "compares_to_base", "base_reference",
            "make_batch", "WEIGHTS", "loss_weights", "Step", "make_step", "captured", "n_terms",
            "Rollout", "rollout"]
 
@@ -190,16 +189,6 @@ class TolerantWindow:
         raw = (np.abs(self.pos - 1.0) > r.window_band) | (self.neg > r.window_neg) | (jump > r.window_jump)
         self._since = np.where(raw, 0, self._since + 1)
         return (self._since <= r.window_hold).astype(float)
-
-
-def paper_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """:class:`PaperWindow` over a record ``v_g`` (..., T, 2) V: (..., T) 0/1."""
-    return window(v_g, cfg.replace(rpb=dataclasses.replace(cfg.rpb, window="paper")))
-
-
-def tolerant_window(v_g: np.ndarray, cfg: Config) -> np.ndarray:
-    """:class:`TolerantWindow` over a record ``v_g`` (..., T, 2) V: (..., T) 0/1."""
-    return window(v_g, cfg.replace(rpb=dataclasses.replace(cfg.rpb, window="tolerant")))
 
 
 def sequence_estimate(v_g: np.ndarray, cfg: Config) -> tuple[np.ndarray, np.ndarray]:

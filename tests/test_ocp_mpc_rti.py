@@ -51,14 +51,14 @@ def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_shorter(cfg,
     from ocp.runtime.codegen import CFunction
 
     whole = CFunction(ctl.fns.step, ctl.fns.compiled["rti_step"])
-    p = ctl.program()
+    p = ctl.program(tr)
     whole.inputs[0][:], whole.inputs[1][:], whole.inputs[2][:] = p["first"]
     for t in range(prof.steps):
         if t:
             whole.inputs[0][:], whole.inputs[1][:] = p["inputs"][t - 1]
         whole()
         assert np.array_equal(whole.outputs[0], tr["u"][t]), t
-        whole.swap(2, 1)
+        whole.inputs[2][:] = whole.outputs[1]  # the memory carried
     fb, step = tr["step_time_feedback"], tr["step_time_c"]
     assert fb.shape == step.shape and np.all(fb > 0)
     assert np.median(fb) < 0.8 * np.median(step)

@@ -36,7 +36,7 @@ from ocp.model.pi_cascade import pi_cascade
 from ocp.model.scenarios import Profile
 from ocp.runtime import codegen
 
-from .protocol import Program
+from .protocol import Program, Trajectory
 from ocp.runtime.stored import ROOT
 
 __all__ = ["TUNED", "TUNED_FF", "GAIN_SECTIONS", "gains_file", "cascade_function", "Cascade", "make_base",
@@ -103,12 +103,10 @@ class Cascade:
         self._zero = np.zeros(2)
 
     def reset(self, eta0: np.ndarray, profile: Profile, plant: Config) -> None:
-        """Nothing to reset (the cascade's states are part of ``eta``) but the record of its inputs."""
-        self._inputs: list[list[np.ndarray]] = []
+        """Nothing to reset: the cascade's states are part of ``eta``."""
 
     def step(self, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
         """``u = 0``, after the cascade's law on the measurement (what the drive computes)."""
-        self._inputs.append([eta, d])
         if self.in_c:
             self._law.inputs[0][:], self._law.inputs[1][:] = eta, d
             self._law()
@@ -120,11 +118,13 @@ class Cascade:
         """Nothing besides the trajectory."""
         return {}
 
-    def program(self) -> Program | None:
-        """The run's calls of the law, for timing in a C program; None off the C path."""
-        if not self.in_c or not self._inputs:
+    def program(self, traj: Trajectory) -> Program | None:
+        """The run's calls of the law (on its measurements), for timing in a C program; None off the C path."""
+        if not self.in_c:
             return None
-        return Program(function=self._f, first=self._inputs[0], inputs=self._inputs[1:], carry=[], libs=())
+        eta, d = traj["eta"], traj["d"]
+        return Program(function=self._f, first=[eta[0], d[0]], inputs=[[eta[t], d[t]] for t in range(1, len(d))],
+                       carry=[], libs=())
 
 
 def make_base(cfg: Config, **_: Any) -> Cascade:

@@ -128,7 +128,7 @@ def run(controller: Controller, cfg: Config, profile: Profile, eta0: np.ndarray,
         out["step_time_feedback"] = latency
     out.update(controller.record())
     program = getattr(controller, "program", None)
-    if time_program and program is not None and (p := program()) is not None:
+    if time_program and program is not None and (p := program(out)) is not None:
         times = [codegen.time_in_c(p["function"], p["first"], p["inputs"], p["carry"], p["libs"])
                  for _ in range(PROGRAM_RUNS)]
         if times[0] is not None:

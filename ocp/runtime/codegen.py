@@ -191,8 +191,7 @@ class CFunction:
 
     ``inputs[i]`` and ``outputs[i]`` are float64 numpy vectors of ``f.nnz_in(i)`` /
     ``f.nnz_out(i)`` entries (dense inputs only): write the inputs in place, call, read
-    the outputs. :meth:`swap` exchanges an input and an output buffer (to carry a state
-    from one call to the next without copying).
+    the outputs.
     """
 
     def __init__(self, f: ca.Function, so: Path):
@@ -216,21 +215,13 @@ class CFunction:
         self._res = (ctypes.c_void_p * n_res)()
         self._iw = np.zeros(n_iw, dtype=np.int64)
         self._w = np.zeros(n_w)
-        self._point()
-        self._fn = fn
-        self._call_args = (self._arg, self._res, self._iw.ctypes.data_as(ctypes.c_void_p),
-                           self._w.ctypes.data_as(ctypes.c_void_p), self._mem)
-
-    def _point(self) -> None:
-        for i, a in enumerate(self.inputs):
+        for i, a in enumerate(self.inputs):  # the buffers stay put: the pointers are set once
             self._arg[i] = a.ctypes.data
         for i, r in enumerate(self.outputs):
             self._res[i] = r.ctypes.data
-
-    def swap(self, i_in: int, i_out: int) -> None:
-        """Exchange the buffers of input ``i_in`` and output ``i_out`` (same size)."""
-        self.inputs[i_in], self.outputs[i_out] = self.outputs[i_out], self.inputs[i_in]
-        self._point()
+        self._fn = fn
+        self._call_args = (self._arg, self._res, self._iw.ctypes.data_as(ctypes.c_void_p),
+                           self._w.ctypes.data_as(ctypes.c_void_p), self._mem)
 
     def __call__(self) -> int:
         """Evaluate on the current input buffers; the C function's return code (0: success)."""

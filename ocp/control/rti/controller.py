@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 
 from ocp.control.grid_predictor import SequenceEstimator
-from ocp.control.protocol import Program
+from ocp.control.protocol import Program, Trajectory
 from ocp.model.params import Config
 from ocp.model.scenarios import Profile, disturbance
 from ocp.runtime import codegen
@@ -71,8 +71,7 @@ class Rti:
             if self.fns.oracle else None
         self._estimator = SequenceEstimator(self.cfg)
         self._ok = np.zeros(profile.steps, dtype=bool)
-        self._etas: list[np.ndarray] = []
-        self._d_ins: list[np.ndarray] = []
+        self._d_ins: list[np.ndarray] = []  # the C program's input besides the measured state
         self._mem = self._mem0 = self._sol = None
         self._t = 0
 
@@ -83,7 +82,6 @@ class Rti:
         if self._mem is None:
             self._mem = self._mem0 = np.asarray(self.fns.init(eta, d_in)).ravel()
         self._eta, self._d_in = np.array(eta, dtype=float), d_in
-        self._etas.append(self._eta)
         self._d_ins.append(d_in)
         try:
             u, self._sol, checks = self._feedback(eta, d_in, self._mem)
@@ -112,13 +110,14 @@ class Rti:
         ``c_path`` (bool, 0-d)."""
         return {"solver_success": self._ok, "c_path": np.array(self.in_c)}
 
-    def program(self) -> Program | None:
+    def program(self, traj: Trajectory) -> Program | None:
         """The run's whole steps (``rti_step``, its memory carried) for timing in a C program; None off the C
         path."""
-        if not self.in_c or not self._etas:
+        if not self.in_c or not self._d_ins:
             return None
-        return Program(function=self.fns.step, first=[self._etas[0], self._d_ins[0], self._mem0],
-                       inputs=[[e, d] for e, d in zip(self._etas[1:], self._d_ins[1:])], carry=[(1, 2)],
+        eta = traj["eta"]
+        return Program(function=self.fns.step, first=[eta[0], self._d_ins[0], self._mem0],
+                       inputs=[[eta[t], d] for t, d in enumerate(self._d_ins[1:], 1)], carry=[(1, 2)],
                        libs=self.fns.libs)
 
 
