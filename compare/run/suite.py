@@ -308,10 +308,14 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     """
     tasks = list(tasks)
     todo = [t for t in tasks if not folder.done(t)]
-    # the costly runs first, so that the cheap ones fill the workers while they finish
+    # the costly runs first, so that the cheap ones fill the workers while they finish; then one run of each
+    # other controller, so that each compiles its C in one worker while the other runs (a worker compiles
+    # what is not yet in the cache: two starting on the same controller would both compile it)
     ocp = registry.bound().name
     costly = {c.name for c in registry.REGISTRY.values() if c.costly}
-    closed = sorted((t for t in todo if t.controller != ocp), key=lambda t: t.controller not in costly)
+    closed = [t for t in todo if t.controller != ocp]
+    first = {id(t) for t in {t.controller: t for t in reversed(closed)}.values()}
+    closed.sort(key=lambda t: (t.controller not in costly, id(t) not in first))
     by_stem = {t.stem: t for t in todo}
     failed: dict[str, dict[str, Any]] = {}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:
@@ -326,13 +330,15 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
         for record, traj in _executor_results(cfg, closed, workers, scheduler, options or {}, bar.write,
                                               worker_timeout):
             keep(by_stem[f"{record['controller']}__{record['scenario']}"], record, traj)
+        on_scenario: dict[str, list[Task]] = {}
+        for t in tasks:
+            if t.controller != ocp:
+                on_scenario.setdefault(t.scenario.name, []).append(t)
+
         def peers(bound_task: Task) -> dict[str, tuple[float, Callable[[], Any]]]:
-            found = {}
-            for t in tasks:
-                if t.scenario.name == bound_task.scenario.name and t.controller != ocp and folder.done(t):
-                    found[t.controller] = (folder.read(t)["metrics"].get("cost", math.nan),
-                                           _trajectory_loader(cfg, t, (options or {}).get(t.controller)))
-            return found
+            return {t.controller: (folder.read(t)["metrics"].get("cost", math.nan),
+                                   _trajectory_loader(cfg, t, (options or {}).get(t.controller)))
+                    for t in on_scenario.get(bound_task.scenario.name, []) if folder.done(t)}
 
         for task, record, traj in _bound_tasks(cfg, [t for t in todo if t.controller == ocp], workers,
                                                scheduler, progress, worker_timeout, peers):
