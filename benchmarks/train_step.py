@@ -107,6 +107,13 @@ def naive_rollout(model: RpbModel, batch: Batch, cfg: Config) -> torch.Tensor:
     return total / (T * B)
 
 
+def _printed_as_json(summary: dict, args: argparse.Namespace) -> bool:
+    """Print ``summary`` as JSON (``--json``); whether it was, so that the caller prints its table otherwise."""
+    if args.json:
+        print(json.dumps(summary, indent=2, allow_nan=False))
+    return bool(args.json)
+
+
 def _timed(fn, repeats: int) -> list[float]:
     out = []
     for _ in range(repeats):
@@ -166,8 +173,7 @@ def _nproc_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
                "fixed_seconds_per_adam_step": fixed, "seconds_per_sample_per_adam_step": per_sample,
                "speedup_bound": (fixed + per_sample * args.batch) / (fixed + per_sample * args.batch / n),
                "batch_for_1.6x": _batch_for(1.6, fixed, per_sample, n)}
-    if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=False))
+    if _printed_as_json(summary, args):
         return
     print(f"one Adam step (forward + backward + all-reduce), mini-batch {args.batch}, horizon {args.horizon}, "
           f"{TRAIN_DTYPE}, one thread per process, median of {args.repeats}:")
@@ -221,8 +227,7 @@ def _sweep_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
         rows.append({"alpha_v": alpha_v, "first_call_s": time.perf_counter() - t0, "loss": float(loss),
                      "graphs_compiled": int(counters["stats"]["unique_graphs"])})
     summary = {"sweep": rows, "unroll": unroll, "batch": args.batch, "dtype": str(TRAIN_DTYPE)}
-    if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=False))
+    if _printed_as_json(summary, args):
         return
     print(f"one compiled step reweighted to three barrier weights (batch {args.batch}, {warm} steps, {TRAIN_DTYPE}):")
     for r in rows:
@@ -254,8 +259,7 @@ def _device_main(args: argparse.Namespace, cfg: Config, unroll: int) -> None:
     summary = {"device": str(device), "batch": args.batch, "horizon": args.horizon, "unroll": unroll,
                "us_per_step": med * 1e6, "sample_steps_per_s": args.batch / med, "compile_and_record_s": compile_s,
                "rounds_us_per_step": [t * 1e6 for t in per_step], "dtype": str(TRAIN_DTYPE)}
-    if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=False))
+    if _printed_as_json(summary, args):
         return
     print(f"{device}: batch {args.batch}, horizon {args.horizon}, unroll {unroll}, {TRAIN_DTYPE}, forward + backward, "
           f"step captured as CUDA graphs; compile and record {compile_s:.1f} s (once per run)")
@@ -333,8 +337,7 @@ def main() -> None:
                "naive_threads_2_over_1": statistics.median(
                    [b / a for a, b in zip(per_step["naive_threads1"], per_step["naive_threads2"])]),
                "chosen_threads": cfg.train.threads}
-    if args.json:
-        print(json.dumps(summary, indent=2, allow_nan=False))
+    if _printed_as_json(summary, args):
         return
     print(f"batch {args.batch}, default REN ({cfg.rpb.n_states} states, {cfg.rpb.n_neurons} neurons), {TRAIN_DTYPE}, "
           f"forward + backward, median of {args.repeats} interleaved rounds; unroll {unroll}, compile {compile_s:.1f} s (once per run)")
