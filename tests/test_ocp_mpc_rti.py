@@ -67,7 +67,8 @@ def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_shorter(cfg,
 @needs_cc
 def test_the_c_program_times_the_whole_step_without_changing_the_run(cfg, eta0):
     """``time_program``: the whole step timed in a C program without Python on the loop's inputs (memory carried
-    from call to call): the same trajectory bit for bit, one time per step, below the step timed from Python."""
+    from call to call): the same trajectory bit for bit, one time per step (how the times compare is
+    ``benchmarks/controllers.py``'s to measure: on a loaded machine either can be the larger)."""
     prof = phase_drop(300, 100, 250, 0.8)
     plain = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c")
     tr = mpc_rti_rollout(cfg, prof, eta0, oracle=False, path="c", time_program=True)
@@ -75,8 +76,7 @@ def test_the_c_program_times_the_whole_step_without_changing_the_run(cfg, eta0):
     assert np.array_equal(plain["u"], tr["u"]) and np.array_equal(plain["eta"], tr["eta"])
     prog = tr["step_time_c_program"]
     assert prog.shape == (prof.steps,) and np.all(prog > 0)
-    assert np.median(prog) < np.median(tr["step_time"])  # no Python around the call
-    assert np.median(tr["step_time_feedback"]) < np.median(tr["step_time"])
+    assert tr["step_time_feedback"].shape == (prof.steps,) and np.all(tr["step_time_feedback"] <= tr["step_time"])
 
 
 def test_generated_c_has_no_machine_specific_flags():
@@ -131,6 +131,30 @@ def test_first_fault_of_the_test_profile(cfg, eta0):
     assert (~tr["solver_success"]).sum() <= 0.01 * tr["u"].shape[0]
 
 
+@needs_cc
+def test_the_trust_region_carries_a_deep_sag_through_its_clearance(cfg):
+    """``rti.trust_du``: a symmetric sag to 20 % for 300 ms, causal. With the trust region the step after the
+    clearance stays on the shifted plan: no fallback, |i_g| at most 1.05 i_max, v_dc above the base's minimum;
+    without it (1e3) the one Gauss-Newton step of the stale linearisation jumps to the u_max box and the
+    current trips the fallback."""
+    from compare.run.controllers import run_base
+    from compare.run.scenarios import family
+    from ocp.model.steady_state import initial_state
+
+    sc = [s for s in family(cfg, "symmetric") if s.name == "symmetric_0.80"][0]
+    eta0 = initial_state(cfg, sc.profile)
+    base = trajectory_metrics(run_base(cfg, sc.profile, eta0), cfg)
+    runs = {}
+    for trust in (cfg.rti.trust_du, 1e3):
+        c = cfg.replace(rti=dataclasses.replace(cfg.rti, trust_du=trust))
+        tr = mpc_rti_rollout(c, sc.profile, eta0, oracle=False)
+        runs[trust] = (int((~tr["solver_success"]).sum()), trajectory_metrics(tr, cfg))
+    fallbacks, m = runs[cfg.rti.trust_du]
+    assert fallbacks == 0
+    assert m["i_g_max"] <= 1.05 * cfg.drive.i_max and m["v_dc_min"] >= base["v_dc_min"]
+    assert runs[1e3][0] > 0
+
+
 def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
     monkeypatch.setattr(codegen, "compiler", lambda: None)
     c = cfg.replace(rti=dataclasses.replace(cfg.rti, u_weight=1.01 * cfg.rti.u_weight))  # not built before
@@ -155,7 +179,7 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known limitation: on partial-load faults the RTI offset u drifts with the "
                    "current-PI integrators (u plus an integrator shift is a near-flat direction of the 10-step "
-                   "objective) and the steps after the fault clears diverge (README, 'Controllers')")
+                   "objective); after the fault clears the current peaks at 1.17 i_max (README, 'Controllers')")
 def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
     from compare.run.scenarios import family

@@ -473,6 +473,9 @@ class RtiParams(_Section):
                               "trust_release i_max (hysteresis; = trust_i: none)")
     u_max: float = _f(10.0, "pos", "bound on |u| components (wide: after a deep fault u cancels the wound-up "
                       "m_b of the cascade, beyond 1)")
+    trust_du: float = _f(0.5, "pos", "trust region of the iteration: bound on each component of the QP's step du "
+                         "(the change of u from the shifted plan); it keeps the one Gauss-Newton step of a stale "
+                         "linearisation, as at a fault's clearance, from jumping to the u_max box")
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")
 
     def _check(self) -> None:

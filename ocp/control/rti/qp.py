@@ -221,13 +221,14 @@ def _qp_solver(cfg: Config, lay: Layout) -> ca.Function:
 
 
 def _bounds(cfg: Config, lay: Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, ca.MX]:
-    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``."""
+    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``: ``|u| <= u_max`` and
+    the trust region ``|du| <= trust_du`` of the iteration."""
     p, r, n = cfg.drive, cfg.rti, lay.n
     lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
     ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, r.m_limit], n))
     u_vec = ca.vec(U)
-    lbx = ca.vertcat(-r.u_max - u_vec, ca.DM(np.tile([-_BIG, 0.0], n)))
-    ubx = ca.vertcat(r.u_max - u_vec, ca.DM(np.tile([_BIG, _BIG], n)))
+    lbx = ca.vertcat(ca.fmax(-r.u_max - u_vec, -r.trust_du), ca.DM(np.tile([-_BIG, 0.0], n)))
+    ubx = ca.vertcat(ca.fmin(r.u_max - u_vec, r.trust_du), ca.DM(np.tile([_BIG, _BIG], n)))
     return lb, ub, lbx, ubx
 
 
@@ -341,8 +342,8 @@ class Sparse:
         big = ca.DM.ones(NX) * _BIG
         lbx, ubx = [dz0], [dz0]
         for k in range(n):
-            lbx += [ca.vertcat(-r.u_max - U[:, k], -_BIG, 0.0), -big]
-            ubx += [ca.vertcat(r.u_max - U[:, k], _BIG, _BIG), big]
+            lbx += [ca.vertcat(ca.fmax(-r.u_max - U[:, k], -r.trust_du), -_BIG, 0.0), -big]
+            ubx += [ca.vertcat(ca.fmin(r.u_max - U[:, k], r.trust_du), _BIG, _BIG), big]
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
         H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
