@@ -42,6 +42,13 @@ whose slack costs the loss's ``alpha_i s_i^2`` plus an exact L1 penalty
 margin (``i_limit`` < 1) for the error of the linearised norm and of the
 prediction.
 
+Trust region: each component of the step ``du`` (the change of ``u`` from the shifted plan) is bounded by
+``rti.trust_du``. One Gauss-Newton iteration per step trusts a linearisation made for the last
+prediction; when a fault clears, that prediction is wrong and the unbounded step of the QP jumped to the
+``u_max`` box (``|u| = 10`` four steps after a sag to 20 % cleared), the current tripped the fallback and
+v_dc left the band. With the step bounded the plan moves to the new grid over a few steps
+(``docs/performance.md``, "The causal NMPC's prediction and robustness", has the suite's figures).
+
 Condensing: the state deviations are eliminated,
 ``dz_k = Phi_k dz_0 + Gamma_k du + c_k`` (``c_k`` carries the shooting
 defects), leaving a dense QP in ``[du (2N), s (2N)]`` with ``3N`` rows, solved
