@@ -16,8 +16,9 @@ from compare.run.suite import Task
 
 __all__ = ["DEFAULT_COSTLY", "choose", "parse_options", "build_tasks", "scenario_rows", "notes"]
 
-#: the costly controllers' scenarios on the shipped defaults, chosen to fit the 10-minute budget
-DEFAULT_COSTLY = "test_first,heldout:0-2"
+#: the costly controllers' scenarios on the shipped defaults: a run of the Ipopt NMPCs costs 30-45 s here, and these
+#: two each keep `./dev compare` within 10 minutes on a 2-core machine (docs/performance.md)
+DEFAULT_COSTLY = "test_first,heldout:0"
 
 
 def parse_options(specs: list[str]) -> dict[str, dict[str, Any]]:
