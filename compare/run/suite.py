@@ -314,8 +314,8 @@ def run_suite(cfg: Config, tasks: Iterable[Task], folder: RunFolder, *, workers:
     ocp = registry.bound().name
     costly = {c.name for c in registry.REGISTRY.values() if c.costly}
     closed = [t for t in todo if t.controller != ocp]
-    first = {id(t) for t in {t.controller: t for t in reversed(closed)}.values()}
-    closed.sort(key=lambda t: (t.controller not in costly, id(t) not in first))
+    first = {t.controller: t for t in reversed(closed)}  # each controller's first task
+    closed.sort(key=lambda t: (t.controller not in costly, first[t.controller] is not t))
     by_stem = {t.stem: t for t in todo}
     failed: dict[str, dict[str, Any]] = {}
     with tqdm(total=len(todo), desc="afe compare", unit="run", disable=not progress) as bar:

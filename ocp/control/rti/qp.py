@@ -221,15 +221,21 @@ def _qp_solver(cfg: Config, lay: Layout) -> ca.Function:
 
 
 def _bounds(cfg: Config, lay: Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, ca.MX]:
-    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]``: ``|u| <= u_max`` and
-    the trust region ``|du| <= trust_du`` of the iteration."""
+    """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]`` (:func:`_du_box`)."""
     p, r, n = cfg.drive, cfg.rti, lay.n
     lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
     ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, r.m_limit], n))
-    u_vec = ca.vec(U)
-    lbx = ca.vertcat(ca.fmax(-r.u_max - u_vec, -r.trust_du), ca.DM(np.tile([-_BIG, 0.0], n)))
-    ubx = ca.vertcat(ca.fmin(r.u_max - u_vec, r.trust_du), ca.DM(np.tile([_BIG, _BIG], n)))
+    du_lo, du_hi = _du_box(cfg, ca.vec(U))
+    lbx = ca.vertcat(du_lo, ca.DM(np.tile([-_BIG, 0.0], n)))
+    ubx = ca.vertcat(du_hi, ca.DM(np.tile([_BIG, _BIG], n)))
     return lb, ub, lbx, ubx
+
+
+def _du_box(cfg: Config, U: ca.MX) -> tuple[ca.MX, ca.MX]:
+    """Bounds of the step ``du`` from the guess ``U`` (any shape): ``|U + du| <= u_max`` and the trust region
+    ``|du| <= trust_du``."""
+    r = cfg.rti
+    return ca.fmax(-r.u_max - U, -r.trust_du), ca.fmin(r.u_max - U, r.trust_du)
 
 
 class Condensed:
@@ -335,15 +341,16 @@ class Sparse:
         return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
 
     def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
-        n, r = self.n, self.cfg.rti
+        n = self.n
         q = self._split(mem)
         Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
         dz0 = z0 - Z[:, 0]
         big = ca.DM.ones(NX) * _BIG
         lbx, ubx = [dz0], [dz0]
         for k in range(n):
-            lbx += [ca.vertcat(ca.fmax(-r.u_max - U[:, k], -r.trust_du), -_BIG, 0.0), -big]
-            ubx += [ca.vertcat(ca.fmin(r.u_max - U[:, k], r.trust_du), _BIG, _BIG), big]
+            du_lo, du_hi = _du_box(self.cfg, U[:, k])
+            lbx += [ca.vertcat(du_lo, -_BIG, 0.0), -big]
+            ubx += [ca.vertcat(du_hi, _BIG, _BIG), big]
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
         H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
