@@ -138,3 +138,43 @@ def test_a_cache_folder_that_cannot_be_written_gives_the_python_path_with_one_no
     assert notes[0].startswith("note: cannot use the cache folder /proc/afe-cache/codegen for generated C")
     assert notes[0].endswith("using the Python path")
     assert notes[1].startswith("note: cannot write /proc/afe-cache/operating_point_")
+
+
+def test_hpipm_options_get_their_defaults_before_the_generated_assignments():
+    """Each HPIPM block of generated code first gets ``d_ocp_qp_ipm_arg_set_default`` of its own mode, so
+    that the fields the code generator does not name are not left as the stack held them."""
+    block = "  p.N = 10;\n  p.hpipm_options.mu0 = 1e1;\n  p.hpipm_options.iter_max = 30;\n  p.hpipm_options.mode = {};\n"
+    code = "int f() {\n" + block.format(3) + "}\nint g() {\n" + block.format(1) + "}\n"
+    out = codegen._complete_hpipm_options(code)
+    assert out.count("d_ocp_qp_ipm_arg_set_default") == 2
+    for mode in (3, 1):
+        call = f"  d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) {mode}, &p.hpipm_options);\n"
+        assert call + "  p.hpipm_options.mu0 = 1e1;\n  p.hpipm_options.iter_max = 30;\n  p.hpipm_options.mode = " \
+            f"{mode};" in out
+    assert "".join(ln + "\n" for ln in out.splitlines() if "set_default" not in ln) == code
+    assert codegen._complete_hpipm_options("int f() { return 0; }\n") == "int f() { return 0; }\n"
+
+
+def test_generated_hpipm_solves_the_qp_its_plugin_solves():
+    """The RTI's stage-structured QP through HPIPM: generated C returns success and the plugin's ``u``."""
+    from ocp.control.grid_predictor import SequenceEstimator
+    from ocp.control.rti.phases import rti_functions
+    from ocp.model.params import Config
+
+    cfg = Config()
+    cfg = cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver="hpipm"))
+    fns = rti_functions(cfg, False)
+    eta = steady_state.operating_point(cfg)
+    d_in = SequenceEstimator(cfg).update(np.array([cfg.drive.tau_l, 0.7 * cfg.drive.V_g, 0.0]))  # a deep sag
+    moved = eta.copy()
+    moved[1] *= 0.98
+    mem = np.asarray(fns.init(eta, d_in)).ravel()
+    u_plugin, _, ok = fns.feedback(moved, d_in, mem)
+    assert float(ok[0]) == 1.0
+    cf = codegen.CFunction(fns.feedback, fns.compiled["rti_feedback"])
+    for buf, a in zip(cf.inputs, (moved, d_in, mem)):
+        buf[:] = a
+    assert cf() == 0
+    u_plugin = np.asarray(u_plugin).ravel()
+    assert np.abs(u_plugin).max() > 1e-3
+    assert np.abs(cf.outputs[0] - u_plugin).max() <= 1e-9 * max(1.0, np.abs(u_plugin).max())

@@ -26,6 +26,63 @@ def test_rti_settings_are_checked():
         RtiParams(qp_solver="clarabel")
     with pytest.raises(ConfigError, match="rti.codegen"):
         RtiParams(codegen=1)
+    with pytest.raises(ConfigError, match="rti.moves = 5 is invalid with rti.qp_solver = 'hpipm'"):
+        RtiParams(qp_solver="hpipm", horizon=10, moves=5)
+
+
+def test_move_blocking_is_the_one_step_qp_with_each_move_held():
+    """``rti.moves`` < horizon: the condensed QP in the block moves is the per-step QP with ``du = E dv``
+    (``H_b = E' H E``, ``g_b = E' g``, ``A_b = A E``; rows and constants unchanged), and ``E`` holds a move in
+    the frame rotating with the grid from its block's first step (one-step blocks: the identity)."""
+    import casadi as ca
+
+    from ocp.control.rti.qp import NU, NX, Layout, _prepare, block_lengths
+    from ocp.model.per_unit import state_scale
+    from ocp.model.params import Config
+    from ocp.model.steady_state import operating_point
+
+    cfg, n = Config(), 20
+    rng = np.random.default_rng(0)
+    z0 = operating_point(cfg) / state_scale(cfg)
+    Z = z0[:, None] * (1 + 0.01 * rng.standard_normal((NX, n + 1)))
+    U = 0.1 * rng.standard_normal((NU, n))
+    th = cfg.drive.w_grid * cfg.drive.h * np.arange(n)
+    D = np.vstack([np.full(n, cfg.drive.tau_l), 2500 * np.cos(th), 1500 * np.sin(th)])  # an unbalanced grid
+    qps = {}
+    for moves in (n, 10):
+        lay = Layout(n, block_lengths(n, moves))
+        sym = ca.MX.sym("Z", NX, n + 1), ca.MX.sym("U", NU, n), ca.MX.sym("D", 3, n), ca.MX.sym("f", 3)
+        q = _prepare(cfg, lay, *sym)
+        f = ca.Function("qp", list(sym), [q[k] for k in ("H", "g0", "A", "b0", "Ax", "Gx")])
+        qps[moves] = lay, [np.asarray(v) for v in f(Z, U, D, [1.0, 0.0, cfg.drive.tau_l])]
+    lay, (H, g, A, b0, Ax, Gx) = qps[n]
+    lay_b, (Hb, gb, Ab, b0b, Axb, Gxb) = qps[10]
+    E = lay_b.moves(cfg)
+    assert lay_b.blocks == (1,) * 5 + (3,) * 5 and lay.moves(cfg).tolist() == np.eye(NU * n).tolist()
+    assert np.allclose(E[NU * 6:NU * 7, NU * 5:NU * 6], [[np.cos(th[1]), -np.sin(th[1])], [np.sin(th[1]), np.cos(th[1])]])
+    k, kb = NU * lay.nb, NU * lay_b.nb
+    assert np.array_equal(b0, b0b) and np.array_equal(Ax, Axb)
+    tol = 1e-12 * max(np.abs(H).max(), 1.0)
+    assert np.abs(E.T @ H[:k, :k] @ E - Hb[:kb, :kb]).max() <= tol
+    assert np.abs(E.T @ g[:k] - gb[:kb]).max() <= 1e-12 * np.abs(g).max()
+    assert np.abs(A[:, :k] @ E - Ab[:, :kb]).max() <= 1e-12 * np.abs(A).max()
+    assert np.abs(E.T @ Gx[:k] - Gxb[:kb]).max() <= 1e-12 * np.abs(Gx).max()
+
+
+def test_a_stale_plan_over_the_modulation_limit_leaves_the_qp_feasible(cfg, eta0):
+    """A guess whose |m_b + u| is far past m_max (as after a fault's clearance) and which the trust region
+    cannot bring back in one step: every row of the QP is soft, so the QP is solved (no fallback), its step
+    stays in the trust region and moves |u| down, and the modulation slack carries the rest."""
+    ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
+    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])
+    _, sol, ok = ctl.feedback(eta0, d, ctl.init(eta0, d))
+    sol = np.asarray(sol).ravel()
+    n, nz = ctl.horizon, 10 * (ctl.horizon + 1)
+    sol[nz:nz + 2 * n] = 3.0  # u = (3, 3) on every step: |m_b + u| about 6 m_max
+    u, _, ok = ctl.feedback(eta0, d, ctl.prepare(eta0, d, sol))
+    u = np.asarray(u).ravel()
+    assert float(ok[0]) == 1.0
+    assert np.all(u >= 3.0 - cfg.rti.trust_du - 1e-6) and np.all(u < 3.0 - 0.1)
 
 
 @needs_cc
@@ -99,6 +156,23 @@ def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     # from the cold start it prepared, the next step with a measurement in range succeeds again
     _, _, ok = ctl.step(eta0, d, mem_next)
     assert float(ok[0]) == 1.0
+
+
+@needs_cc
+def test_a_qp_that_fails_in_generated_c_is_a_failure_not_the_last_output():
+    """Generated code returns early on a failed QP, leaving its output buffers as the last call left them:
+    the C path raises (the controller's fallback), it does not hand back the previous step's ``u``."""
+    import casadi as ca
+
+    from ocp.control.rti.controller import _Phase
+
+    lo = ca.MX.sym("lo")
+    qp = ca.conic("q", "daqp", {"h": ca.Sparsity.dense(1, 1), "a": ca.Sparsity.dense(1, 1)}, {"error_on_fail": False})
+    f = ca.Function("qp_of_a_row", [lo], [qp(h=2.0, g=-1.0, a=1.0, lba=lo, uba=lo + 1.0, lbx=-1.0, ubx=1.0)["x"]])
+    phase = _Phase(f, codegen.compile_function(f, ("daqp",)))
+    assert phase(np.array([-0.5]))[0] == pytest.approx(0.5)
+    with pytest.raises(RuntimeError, match="qp_of_a_row failed in generated C"):
+        phase(np.array([2.0]))  # x >= 2 and x <= 1: infeasible
 
 
 def test_the_fallback_holds_until_the_current_is_below_trust_release(cfg, eta0):

@@ -456,6 +456,8 @@ class RtiParams(_Section):
 
     _section = "rti"
     horizon: int = _f(10, "posint", "prediction steps (multiple shooting)")
+    moves: int = _f(10, "posint", "control moves over the horizon (move blocking, ocp.control.rti.qp.block_lengths): "
+                    "the first moves // 2 last one step, the others share the rest; >= horizon: one per step")
     terminal_weight: float = _f(0.0, "nonneg", "weight of the terminal cost: the v_dc cost-to-go of the cascade "
                                 "alone (u = 0) from the last predicted state, linearised at its steady state "
                                 "(discrete Lyapunov equation, ocp.control.rti.qp.terminal_cost); 0: none")
@@ -482,6 +484,9 @@ class RtiParams(_Section):
         if self.qp_solver not in RTI_QP_SOLVERS:
             raise ConfigError(f"rti.qp_solver = {self.qp_solver!r} is invalid: must be one of "
                               f"{', '.join(RTI_QP_SOLVERS)}")
+        if self.qp_solver == "hpipm" and self.moves < self.horizon:
+            raise ConfigError(f"rti.moves = {self.moves} is invalid with rti.qp_solver = 'hpipm': its stage-structured "
+                              f"QP has one move per step (set rti.moves >= rti.horizon = {self.horizon})")
 
 
 _SECTIONS: dict[str, type] = {

@@ -32,6 +32,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import re
 import shutil
 import subprocess
 import sys
@@ -166,7 +167,32 @@ def _generate(functions: Sequence[ca.Function], main: str = "") -> str:
         cg.add_include("time.h")
         cg.add_include("stdio.h")
         cg.add_include("stdlib.h")
-    return cg.dump() + main
+    return _complete_hpipm_options(cg.dump()) + main
+
+
+_HPIPM_MODE = re.compile(r"^(\s*)p\.hpipm_options\.mode = (\d+);$", re.MULTILINE)
+
+
+def _complete_hpipm_options(code: str) -> str:
+    """Give HPIPM's options in generated code the defaults its CasADi plugin gives them.
+
+    CasADi's code generator for HPIPM fills ``struct d_ocp_qp_ipm_arg`` field by field in a struct on the
+    stack, and the HPIPM of the CasADi 3.8 wheel has five fields it does not name (``dual_gap_max``,
+    ``lam0_min``, ``t0_min``, ``t0_init``, ``update_fact_exit``): they hold whatever the stack held, and a QP
+    that the plugin solves in 6 iterations ends in generated code as failed (``tests/test_codegen.py``).
+    The plugin copies a whole struct set by ``d_ocp_qp_ipm_arg_set_default(mode, ...)``; the same call,
+    inserted before the generated assignments of each HPIPM block, makes both pass HPIPM the same options.
+    """
+    out, pos = [], 0
+    for m in _HPIPM_MODE.finditer(code):
+        first = code.rfind("p.hpipm_options.mu0 =", pos, m.start())
+        if first < 0:
+            continue
+        line = code.rfind("\n", 0, first) + 1
+        out += [code[pos:line], f"{m.group(1)}d_ocp_qp_ipm_arg_set_default((enum hpipm_mode) {m.group(2)}, "
+                "&p.hpipm_options);\n"]
+        pos = line
+    return "".join(out) + code[pos:]
 
 
 def compile_function(f: ca.Function, libs: Sequence[str] = ()) -> Path | None:

@@ -33,14 +33,18 @@ cost-to-go of the cascade alone from the last predicted state, from a discrete L
 on the linearised closed loop (measured on the hardest scenarios it made the iteration less robust
 at every weight tried, ``docs/performance.md``).
 
-Constraints, linearised along the guess: ``|m_b + u| <= rti.m_limit m_max`` (the
+Constraints, linearised along the guess: ``|m_b + u| / m_max - s_m <= rti.m_limit`` (the
 saturation stays inactive, as in the closed-loop NLP; the margin absorbs the error of the
 linearised norm), ``|u_j| <= rti.u_max``,
 and the current limit as a constraint ``|i_g| / i_max - s_i <= rti.i_limit``
 whose slack costs the loss's ``alpha_i s_i^2`` plus an exact L1 penalty
 ``rti.i_penalty s_i``: the limit holds whenever the QP can keep it, with a
 margin (``i_limit`` < 1) for the error of the linearised norm and of the
-prediction.
+prediction. The modulation's slack ``s_m`` costs ``alpha_i s_m^2 + 100 rti.i_penalty s_m``
+(:func:`~ocp.control.rti.qp._slacks`): every row is soft, so a stale linearisation (a plan made for
+the faulted grid, past the modulation limit after the clearance, which the trust region cannot bring
+back in one step) leaves the QP feasible instead of failing it; with the row hard, 8 of 180 scenarios
+of the suite had failed QPs (503 fallback steps), with it soft 4 (2 steps; ``docs/performance.md``).
 
 Trust region: each component of the step ``du`` (the change of ``u`` from the shifted plan) is bounded by
 ``rti.trust_du``. One Gauss-Newton iteration per step trusts a linearisation made for the last
@@ -50,17 +54,22 @@ v_dc left the band. With the step bounded the plan moves to the new grid over a 
 (``docs/performance.md``, "The causal NMPC's prediction and robustness", has the suite's figures).
 
 Condensing: the state deviations are eliminated,
-``dz_k = Phi_k dz_0 + Gamma_k du + c_k`` (``c_k`` carries the shooting
-defects), leaving a dense QP in ``[du (2N), s (2N)]`` with ``3N`` rows, solved
+``dz_k = Gamma_k du + Phi_k dz_0 + c_k`` (``c_k`` carries the shooting
+defects), by one recursion step in SX mapped over the horizon (one loop in generated C, the sparsity
+of the stage Jacobians kept; :func:`~ocp.control.rti.qp._condensing_step`), leaving a dense QP in
+``[du (2 nb), s (3 nb)]`` with ``3N`` rows (``nb`` moves: one per step by default; with ``rti.moves`` below
+the horizon the later moves are held over blocks of steps, each in the frame rotating with the grid,
+:func:`~ocp.control.rti.qp.block_lengths`; measured, a 40-step prediction in 8-16 moves fails after a
+fault's clearance, ``docs/performance.md``), solved
 by ``rti.qp_solver`` (default ``daqp``, a dual active-set solver for dense QPs;
 the others of :data:`ocp.model.params.RTI_QP_SOLVERS` work too, those of
 :data:`~ocp.control.rti.qp.NO_CODEGEN` on the Python path only; on a 500-step phase loss, loaded
 machine: daqp 114 us per step in C, osqp ~1 ms and 7 % failed QPs at its default
 accuracy, qrqp ~20 ms, qpoases 0.4-0.6 ms on the Python path). ``rti.qp_solver =
 "hpipm"`` instead solves the uncondensed multiple-shooting QP in its stage structure
-(:class:`~ocp.control.rti.qp.Sparse`; Python path only: the generated code of the wheel's HPIPM interface
-reports a failed solve on QPs that its Python interface solves in 6 iterations, and its
-generated code then aborts the whole step; around HPIPM the cold start is not
+(:class:`~ocp.control.rti.qp.Sparse`; in generated C too: CasADi's code generator leaves five of the
+wheel's HPIPM options unset, which :func:`ocp.runtime.codegen._complete_hpipm_options` sets to the
+plugin's defaults; around HPIPM the cold start is not
 short-circuited, which crashes it); from the same guess it gives the condensed QP's step to 1e-5 (its
 interior-point tolerance). The initial-state
 deviation enters the gradient and the row bounds linearly, so the feedback

@@ -33,7 +33,10 @@ class _Phase:
                 [np.asarray(self._f(*args)).ravel()]
         for buf, a in zip(self._cf.inputs, args):
             buf[:] = a
-        self._cf()
+        # generated code returns early on a failed QP (error_on_fail does not reach it): the output buffers
+        # then hold the last call's values, which must not pass for this step's
+        if self._cf() != 0:
+            raise RuntimeError(f"{self._f.name()} failed in generated C")
         return [o.copy() for o in self._cf.outputs]
 
 
@@ -85,7 +88,7 @@ class Rti:
         self._d_ins.append(d_in)
         try:
             u, self._sol, checks = self._feedback(eta, d_in, self._mem)
-        except RuntimeError:  # a QP plugin refused its data (e.g. NaN; Python path): fallback and cold start
+        except RuntimeError:  # the QP failed (generated C) or its plugin refused the data (Python): fallback, cold start
             self._sol = None
             return np.zeros(NU)
         self._ok[t] = checks[0] > 0.5

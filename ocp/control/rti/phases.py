@@ -17,7 +17,7 @@ from ocp.model.pi_cascade import norm2
 from ocp.model.backends import CASADI
 from ocp.runtime import codegen
 
-from .qp import FEAS_TOL, LIBS, NO_CODEGEN, NU, NX, SPARSE, Condensed, Layout, Sparse, frame, next_state, predicted
+from .qp import FEAS_TOL, LIBS, NO_CODEGEN, NU, NX, SPARSE, Condensed, Layout, Sparse, block_lengths, frame, next_state, predicted
 
 __all__ = ["RtiFunctions", "rti_functions"]
 
@@ -69,7 +69,7 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     horizon : overrides ``cfg.rti.horizon``
     """
     n = horizon if horizon is not None else cfg.rti.horizon
-    lay = Layout(n)
+    lay = Layout(n, block_lengths(n, cfg.rti.moves))
     sc = ca.DM(state_scale(cfg))
     eta = ca.MX.sym("eta", NX)
     d_in = ca.MX.sym("d_in", 3 * (n + 1) + N_SEQ if oracle else N_SEQ)

@@ -14,14 +14,15 @@ import numpy as np
 from ocp.control.grid_predictor import predicted_step
 from ocp.model.backends import CASADI
 from ocp.model.closed_loop import I_A, I_B, K_MRAW, step
+from ocp.model.frames import rotation
 from ocp.model.params import Config
 from ocp.model.per_unit import state_scale
 from ocp.model.pi_cascade import norm2
 
-__all__ = ["NX", "NU", "FEAS_TOL", "SPARSE", "NO_CODEGEN", "LIBS", "next_state", "predicted", "Layout", "terminal_cost",
+__all__ = ["NX", "NU", "FEAS_TOL", "SPARSE", "NO_CODEGEN", "LIBS", "next_state", "predicted", "Layout", "block_lengths", "terminal_cost",
            "frame", "Condensed", "Sparse"]
 
-NX, NU, NS = 10, 2, 2
+NX, NU, NS = 10, 2, 3
 #: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
 _BIG = 1e3
 #: largest constraint violation of an accepted QP solution (per unit)
@@ -29,9 +30,9 @@ FEAS_TOL = 1e-4
 #: QP solvers of the uncondensed (sparse, stage-structured) QP; the others get the condensed one
 SPARSE = ("hpipm",)
 #: QP solvers whose CasADi interface cannot be code generated: they run on the Python path
-NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs", "hpipm")  # hpipm: its generated code fails here (below)
+NO_CODEGEN = ("qpoases", "proxqp", "piqp", "highs")
 #: shared libraries of the CasADi wheel a generated QP call links against
-LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": ()}
+LIBS = {"daqp": ("daqp",), "osqp": ("osqp",), "qrqp": (), "hpipm": ("hpipm", "blasfeo")}
 
 
 def _per_unit_step(cfg: Config) -> tuple[ca.SX, ca.SX, ca.SX, ca.SX, ca.SX]:
@@ -73,25 +74,77 @@ def predicted(cfg: Config, s: ca.MX, n: int) -> ca.MX:
     return ca.horzcat(*[ca.vertcat(*predicted_step(s, k, cfg)) for k in range(n)])
 
 
+def block_lengths(n: int, moves: int) -> tuple[int, ...]:
+    """Steps of each control move over a prediction of ``n`` steps (move blocking).
+
+    The first ``moves // 2`` moves last one step each (what is applied, and its near future, is resolved
+    step by step); the others share the rest of the horizon in blocks as equal as can be (the longer ones
+    last). ``moves >= n``: one move per step.
+    """
+    if moves >= n:
+        return (1,) * n
+    ones, rest = moves // 2, moves - moves // 2
+    base, extra = divmod(n - ones, rest)
+    return (1,) * ones + tuple(base + (1 if i >= rest - extra else 0) for i in range(rest))
+
+
 @dataclass(frozen=True)
 class Layout:
-    """Offsets of the parts of ``mem``: the guess ``Z`` (10, N+1), ``U`` (2, N) and the QP data."""
+    """The condensed QP's sizes and the parts of ``mem``: the guess ``Z`` (10, N+1), ``U`` (2, N), the QP data.
+
+    ``blocks``: steps of each control move (:func:`block_lengths`). The QP's variables are ``[du (2 nb),
+    s (3 nb)]``: one move and the slacks ``s_v, s_i, s_m`` per block (:func:`_slacks`); its rows ``[v, i, m]``
+    per step.
+    """
 
     n: int
+    blocks: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        if sum(self.blocks) != self.n:
+            raise ValueError(f"blocks = {self.blocks} do not cover the horizon of {self.n} steps")
+
+    @property
+    def nb(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def width(self) -> int:
+        """Columns of a step's sensitivities ``[Gam_k (2 nb) | Phi_k (10) | c_k (1)]``."""
+        return NU * self.nb + NX + 1
 
     @property
     def nv(self) -> int:
-        return (NU + NS) * self.n
+        return (NU + NS) * self.nb
 
     @property
     def nc(self) -> int:
         return 3 * self.n
 
+    @property
+    def block_of(self) -> tuple[int, ...]:
+        """(N,) the block of each step."""
+        return tuple(b for b, ln in enumerate(self.blocks) for _ in range(ln))
+
+    @property
+    def first_step(self) -> tuple[int, ...]:
+        """(nb,) the first step of each block."""
+        return tuple(int(k) for k in np.cumsum((0,) + self.blocks[:-1]))
+
+    def moves(self, cfg: Config) -> np.ndarray:
+        """(2 N, 2 nb) ``E``: the per-step change of ``u`` (alpha-beta, step-major) is ``E du``. A block's
+        move is held in the frame that rotates with the grid at its nominal frequency from the block's first
+        step (held in alpha-beta, a move over a 7-step block is 30 degrees off the grid's rotation)."""
+        E = np.zeros((NU * self.n, NU * self.nb))
+        for k, b in enumerate(self.block_of):
+            E[NU * k:NU * (k + 1), NU * b:NU * (b + 1)] = \
+                rotation(cfg.drive.w_grid * cfg.drive.h * (k - self.first_step[b]))
+        return E
+
     def parts(self) -> list[tuple[str, tuple[int, int]]]:
         n, nv, nc = self.n, self.nv, self.nc
         return [("Z", (NX, n + 1)), ("U", (NU, n)), ("H", (nv, nv)), ("g0", (nv, 1)), ("Gx", (nv, NX)),
-                ("A", (nc, nv)), ("b0", (nc, 1)), ("Ax", (nc, NX)), ("Phi", (NX * n, NX)),
-                ("Gam", (NX * n, NU * n)), ("c", (NX * n, 1))]
+                ("A", (nc, nv)), ("b0", (nc, 1)), ("Ax", (nc, NX)), ("S", (NX * n, self.width))]
 
     @property
     def size(self) -> int:
@@ -153,58 +206,85 @@ def frame(cfg: Config, s: ca.MX, k: int) -> ca.MX:
     return ca.vertcat(a / norm, b / norm, tau)
 
 
+def _slacks(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per slack ``[s_v, s_i, s_m]`` (of the v_dc band, the |i_g| limit and the |m_b + u| limit, per unit):
+    the quadratic weight (the loss's ``alpha_v, alpha_i``; ``alpha_i`` for the modulation too), the L1 weight
+    (the exact penalty ``rti.i_penalty`` on the two limits) and the lower bound. Every row of the QP is soft,
+    so that no linearisation, however stale, makes it infeasible."""
+    w, r = cfg.loss, cfg.rti
+    return (np.array([2 * w.alpha_v, 2 * w.alpha_i, 2 * w.alpha_i]), np.array([0.0, r.i_penalty, 100 * r.i_penalty]),
+            np.array([-_BIG, 0.0, 0.0]))
+
+
+@lru_cache(maxsize=16)
+def _condensing_step(cfg: Config, nb: int) -> ca.Function:
+    """SX ``(S_k, A_k, B_k, R_k, e_k, a_k, Ji_k, Jm_k, Jmu_k, y_k) -> (S_{k+1}, rows_k)``: one step of condensing.
+
+    ``S_k = [Gam_k | Phi_k | c_k]`` (10, 2 nb + 11) gives the state deviation ``dz_k = Gam_k du + Phi_k dz_0 +
+    c_k``; ``B_k R_k`` acts on the move of the block ``e_k`` (one-hot (nb,)); ``a_k`` is the shooting defect;
+    ``rows_k`` (3, 2 nb + 11) are ``[v_dc, |i_g|]`` at ``k+1`` and ``|m_b + u|`` at ``k``, linearised, in the
+    same columns (``y_k = [v_dc, |i_g|, |m|]`` of the guess in the last). A matrix product that keeps the
+    sparsity of the Jacobians: mapped over the horizon it is one loop in generated C, not ``N^2`` MX
+    operations.
+    """
+    st = _stage(cfg)
+    w = NU * nb + NX + 1
+    S = ca.SX.sym("S", NX, w)
+    A, B = ca.SX.sym("A", st.sparsity_out(1)), ca.SX.sym("B", st.sparsity_out(2))
+    R, e, a = ca.SX.sym("R", NU, NU), ca.SX.sym("e", 1, nb), ca.SX.sym("a", NX)
+    ji, jm, jmu = ca.SX.sym("ji", _current(cfg).sparsity_out(1)), ca.SX.sym("jm", st.sparsity_out(4)), \
+        ca.SX.sym("jmu", st.sparsity_out(5))
+    y = ca.SX.sym("y", 3)
+    sc1 = state_scale(cfg)[1] / cfg.drive.v_ref
+    m_row = ca.mtimes(jm, S) + ca.horzcat(ca.kron(e, ca.mtimes(jmu, R)), ca.SX(1, NX), y[2])
+    S_next = ca.mtimes(A, S) + ca.horzcat(ca.kron(e, ca.mtimes(B, R)), ca.SX(NX, NX), a)
+    last = ca.horzcat(ca.SX(1, w - 1), 1.0)
+    rows = ca.vertcat(sc1 * S_next[1, :] + y[0] * last, ca.mtimes(ji, S_next) + y[1] * last, m_row)
+    return ca.Function("rti_condensing_step", [S, A, B, R, e, a, ji, jm, jmu, y], [S_next, rows])
+
+
 def _prepare(cfg: Config, lay: Layout, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> dict[str, ca.MX]:
     """Linearise along the guess ``Z`` (10, N+1), ``U`` (2, N) under ``D`` (3, N) and condense the QP;
     ``frame`` (3): the terminal cost's ``[cos, sin]`` of the positive sequence at step N and ``tau_l``."""
-    n, p, w, r = lay.n, cfg.drive, cfg.loss, cfg.rti
+    n, nb, w, p, lw, r = lay.n, lay.nb, lay.width, cfg.drive, cfg.loss, cfg.rti
     sc1 = state_scale(cfg)[1] / p.v_ref  # v (per unit of v_ref) per unit of z[1]
     zn, A, B, m, Jmz, Jmu = _stage(cfg).map(n)(Z[:, :n], U, D)
     ip, Jiz = _current(cfg).map(n)(Z[:, 1:])
-    a = zn - Z[:, 1:]  # shooting defects
-    phi, gam, c = ca.MX.eye(NX), ca.MX(NX, NU * n), ca.MX(NX, 1)
-    rows_u, rows_x, rows_b, phis, gams, cs = [], [], [], [], [], []
-    rv_u, rv_x, rv_b = [], [], []
-    for k in range(n):
-        # |m_b + u| at stage k, in (dz_k, du_k)
-        jmz = Jmz[:, NX * k:NX * (k + 1)]
-        e_u = ca.horzcat(ca.MX(1, NU * k), Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NU * (n - k - 1)))
-        m_row = (ca.mtimes(jmz, gam) + e_u, ca.mtimes(jmz, phi), m[k] + ca.mtimes(jmz, c))
-        Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
-        head = [ca.mtimes(Ak, gam[:, :NU * k])] if k else []
-        gam = ca.horzcat(*head, Bk, ca.MX(NX, NU * (n - k - 1)))
-        phi = ca.mtimes(Ak, phi)
-        c = ca.mtimes(Ak, c) + a[:, k]
-        phis.append(phi), gams.append(gam), cs.append(c)
-        # v_dc and |i_g| at state k+1
-        jiz = Jiz[:, NX * k:NX * (k + 1)]
-        v_bar = Z[1, k + 1] * sc1
-        rv_u.append(sc1 * gam[1, :]), rv_x.append(sc1 * phi[1, :]), rv_b.append(v_bar + sc1 * c[1])
-        i_row = (ca.mtimes(jiz, gam), ca.mtimes(jiz, phi), ip[k] + ca.mtimes(jiz, c))
-        rows_u += [sc1 * gam[1, :], i_row[0], m_row[0]]
-        rows_x += [sc1 * phi[1, :], i_row[1], m_row[1]]
-        rows_b += [v_bar + sc1 * c[1], i_row[2], m_row[2]]
-    # slack columns: per stage [s_v, s_i]; rows per stage [v + s_v, i - s_i, m]
-    a_s = ca.DM.zeros(lay.nc, NS * n)
-    for k in range(n):
-        a_s[3 * k, NS * k], a_s[3 * k + 1, NS * k + 1] = 1.0, -1.0
-    A_qp = ca.horzcat(ca.vertcat(*rows_u), ca.sparsify(a_s))
+    E = lay.moves(cfg)
+    R = ca.DM(np.hstack([E[NU * k:NU * (k + 1), NU * b:NU * (b + 1)] for k, b in enumerate(lay.block_of)]))
+    onehot = ca.DM(np.eye(nb)[:, list(lay.block_of)].T.reshape(1, -1))
+    S0 = ca.DM(np.hstack([np.zeros((NX, NU * nb)), np.eye(NX), np.zeros((NX, 1))]))
+    y = ca.vertcat(Z[1, 1:] * sc1, ip, m)
+    S, rows = _condensing_step(cfg, nb).mapaccum("rti_condense", n)(
+        S0, A, B, R, onehot, zn - Z[:, 1:], Jiz, Jmz, Jmu, y)
+    S_steps = ca.vertcat(*ca.horzsplit(S, w))  # (10 N, w): step k+1's sensitivities in rows 10 k ..
+    rows = ca.vertcat(*ca.horzsplit(rows, w))  # (3 N, w)
+    rows_u, rows_x, rows_b = rows[:, :NU * nb], rows[:, NU * nb:NU * nb + NX], rows[:, w - 1]
+    # slack columns: per block [s_v, s_i, s_m]; rows per step [v + s_v, i - s_i, m - s_m]
+    a_s = ca.DM.zeros(lay.nc, NS * nb)
+    for k, b in enumerate(lay.block_of):
+        a_s[3 * k, NS * b], a_s[3 * k + 1, NS * b + 1], a_s[3 * k + 2, NS * b + 2] = 1.0, -1.0, -1.0
+    A_qp = ca.horzcat(rows_u, ca.sparsify(a_s))
     # Gauss-Newton Hessian and gradient (the QP minimises 1/2 x'Hx + g'x)
-    sq = np.sqrt(w.alpha_nom)
-    Ru, Rx, R0 = sq * ca.vertcat(*rv_u), sq * ca.vertcat(*rv_x), sq * (ca.vertcat(*rv_b) - 1.0)
-    if r.terminal_weight > 0:  # z_N = Z_N + Phi_N dz_0 + Gam_N du + c_N
+    sq, v_rows = np.sqrt(lw.alpha_nom), slice(0, lay.nc, 3)
+    Ru, Rx, R0 = sq * rows_u[v_rows, :], sq * rows_x[v_rows, :], sq * (rows_b[v_rows] - 1.0)
+    if r.terminal_weight > 0:  # z_N = Z_N + Gam_N du + Phi_N dz_0 + c_N
         lt, target = _terminal_rows(cfg, frame)
-        st = np.sqrt(r.terminal_weight)
-        Ru = ca.vertcat(Ru, st * ca.mtimes(lt, gam))
-        Rx = ca.vertcat(Rx, st * ca.mtimes(lt, phi))
-        R0 = ca.vertcat(R0, st * (ca.mtimes(lt, Z[:, n] + c) - target))
-    u_vec = ca.vec(U)
-    h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * ca.MX.eye(NU * n))
-    h_ss = ca.diag(ca.DM(np.tile([2 * w.alpha_v, 2 * w.alpha_i], n)))
+        S_n, st = S[:, w * (n - 1):], np.sqrt(r.terminal_weight)
+        Ru = ca.vertcat(Ru, st * ca.mtimes(lt, S_n[:, :NU * nb]))
+        Rx = ca.vertcat(Rx, st * ca.mtimes(lt, S_n[:, NU * nb:w - 1]))
+        R0 = ca.vertcat(R0, st * (ca.mtimes(lt, Z[:, n] + S_n[:, w - 1]) - target))
+    # |u|^2 and |du|^2 per step: E has orthonormal blocks, so E'E counts the steps of each move
+    per_move = ca.DM(E.T @ E)
+    per_block = np.repeat(lay.blocks, NS).astype(float)
+    h_uu = 2 * (ca.mtimes(Ru.T, Ru) + (r.u_weight + r.levenberg) * per_move)
+    quad, lin, _ = _slacks(cfg)
+    h_ss = ca.diag(ca.DM(np.tile(quad, nb) * per_block))
     H = ca.diagcat(h_uu, ca.sparsify(h_ss))
-    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * u_vec), ca.DM(np.tile([0.0, r.i_penalty], n)))
-    Gx = ca.vertcat(2 * ca.mtimes(Ru.T, Rx), ca.MX(NS * n, NX))
-    return {"Z": Z, "U": U, "H": H, "g0": g0, "Gx": Gx, "A": A_qp, "b0": ca.vertcat(*rows_b),
-            "Ax": ca.vertcat(*rows_x), "Phi": ca.vertcat(*phis), "Gam": ca.vertcat(*gams), "c": ca.vertcat(*cs)}
+    g0 = ca.vertcat(2 * (ca.mtimes(Ru.T, R0) + r.u_weight * ca.mtimes(ca.DM(E.T), ca.vec(U))),
+                    ca.DM(np.tile(lin, nb) * per_block))
+    Gx = ca.vertcat(2 * ca.mtimes(Ru.T, Rx), ca.MX(NS * nb, NX))
+    return {"Z": Z, "U": U, "H": H, "g0": g0, "Gx": Gx, "A": A_qp, "b0": rows_b, "Ax": rows_x, "S": S_steps}
 
 
 def _qp_solver(cfg: Config, lay: Layout) -> ca.Function:
@@ -222,20 +302,24 @@ def _qp_solver(cfg: Config, lay: Layout) -> ca.Function:
 
 def _bounds(cfg: Config, lay: Layout, U: ca.MX) -> tuple[ca.DM, ca.DM, ca.MX, ca.MX]:
     """Row bounds (lb, ub) before the constant part, and the box (lbx, ubx) of ``[du, s]`` (:func:`_du_box`)."""
-    p, r, n = cfg.drive, cfg.rti, lay.n
+    p, r, n, nb = cfg.drive, cfg.rti, lay.n, lay.nb
     lb = ca.DM(np.tile([1.0 - p.band, -_BIG, -_BIG], n))
     ub = ca.DM(np.tile([1.0 + p.band, r.i_limit, r.m_limit], n))
-    du_lo, du_hi = _du_box(cfg, ca.vec(U))
-    lbx = ca.vertcat(du_lo, ca.DM(np.tile([-_BIG, 0.0], n)))
-    ubx = ca.vertcat(du_hi, ca.DM(np.tile([_BIG, _BIG], n)))
+    boxes = [_du_box(cfg, U[:, k:k + ln]) for k, ln in zip(lay.first_step, lay.blocks)]
+    lbx = ca.vertcat(*[lo for lo, _ in boxes], ca.DM(np.tile(_slacks(cfg)[2], nb)))
+    ubx = ca.vertcat(*[hi for _, hi in boxes], ca.DM(np.full(NS * nb, _BIG)))
     return lb, ub, lbx, ubx
 
 
 def _du_box(cfg: Config, U: ca.MX) -> tuple[ca.MX, ca.MX]:
-    """Bounds of the step ``du`` from the guess ``U`` (any shape): ``|U + du| <= u_max`` and the trust region
-    ``|du| <= trust_du``."""
+    """Bounds (2,) of a move ``du`` held over the steps of the guess ``U`` (2, steps): ``|U_k + R_k du| <=
+    u_max`` on each step and the trust region ``|du| <= trust_du``. Over one step the exact box; over more,
+    through ``|R_k du|_inf <= sqrt(2) |du|_inf`` (``R_k`` the move's rotation, :meth:`Layout.moves`)."""
     r = cfg.rti
-    return ca.fmax(-r.u_max - U, -r.trust_du), ca.fmin(r.u_max - U, r.trust_du)
+    if U.shape[1] == 1:
+        return ca.fmax(-r.u_max - U, -r.trust_du), ca.fmin(r.u_max - U, r.trust_du)
+    room = ca.fmax((r.u_max - ca.mmax(ca.fabs(U))) / np.sqrt(2.0), 0.0)
+    return ca.repmat(ca.fmax(-room, -r.trust_du), NU, 1), ca.repmat(ca.fmin(room, r.trust_du), NU, 1)
 
 
 class Condensed:
@@ -260,15 +344,18 @@ class Condensed:
         x = sol["x"]
         ax = ca.mtimes(q["A"], x)
         viol = ca.mmax(ca.vertcat(ax - uba, lba - ax, x - ubx, lbx - x))
-        dz = ca.mtimes(q["Phi"], dz0) + ca.mtimes(q["Gam"], x[:NU * n]) + q["c"]
-        return q["Z"], q["U"], ca.reshape(x[:NU * n], NU, n), ca.horzcat(dz0, ca.reshape(dz, NX, n)), viol
+        du = x[:NU * self.lay.nb]
+        dz = ca.mtimes(q["S"], ca.vertcat(du, dz0, 1.0))
+        u_steps = ca.mtimes(ca.DM(self.lay.moves(self.cfg)), du)
+        return q["Z"], q["U"], ca.reshape(u_steps, NU, n), ca.horzcat(dz0, ca.reshape(dz, NX, n)), viol
 
 
 class Sparse:
     """The uncondensed QP of multiple shooting, in the stage order HPIPM reads.
 
     Variables ``[x_0, w_0, x_1, w_1, ..., x_N]`` with ``x_k = dz_k`` (10) and ``w_k = [du_k (2), s_v,
-    s_i]`` (the slacks of the state ``k+1``, so that the last stage has no input); per stage ``k < N``
+    s_i, s_m]`` (the slacks of :func:`_slacks`; those of v_dc and |i_g| are the state ``k+1``'s, so that the
+    last stage has no input); per stage ``k < N``
     the 10 dynamics rows ``A_k x_k + B_k du_k - x_{k+1} = -a_k`` and the 3 rows of the condensed QP
     written in ``(x_k, w_k)``: v_dc and |i_g| at ``k+1`` through the linearised step, ``|m_b + u|``
     at ``k``. ``x_0`` is fixed to the measured deviation by its bounds. ``mem`` holds the guess and
@@ -302,19 +389,20 @@ class Sparse:
         e1 = ca.DM.zeros(1, NX)
         e1[1] = sc1
         q_x = 2 * w.alpha_nom * ca.mtimes(e1.T, e1)
-        h_w = ca.diag(ca.DM([2 * (r.u_weight + r.levenberg)] * NU + [2 * w.alpha_v, 2 * w.alpha_i]))
+        quad, lin, _ = _slacks(cfg)
+        h_w = ca.diag(ca.DM([2 * (r.u_weight + r.levenberg)] * NU + list(quad)))
         blocks, grads, rows, lbs, ubs = [], [], [], [], []
         for k in range(n):
             blocks += [q_x if k else ca.DM(NX, NX), h_w]
             v_bar = Z[1, k] * sc1
             grads += [2 * w.alpha_nom * (v_bar - 1.0) * e1.T if k else ca.DM.zeros(NX),
-                      ca.vertcat(2 * r.u_weight * U[:, k], 0.0, r.i_penalty)]
+                      ca.vertcat(2 * r.u_weight * U[:, k], lin)]
             Ak, Bk = A[:, NX * k:NX * (k + 1)], B[:, NU * k:NU * (k + 1)]
             jiz, jmz = Jiz[:, NX * k:NX * (k + 1)], Jmz[:, NX * k:NX * (k + 1)]
             x_blk = ca.vertcat(Ak, sc1 * Ak[1, :], ca.mtimes(jiz, Ak), jmz)
-            w_blk = ca.vertcat(ca.horzcat(Bk, ca.MX(NX, NS)), ca.horzcat(sc1 * Bk[1, :], 1.0, ca.MX(1, 1)),
-                               ca.horzcat(ca.mtimes(jiz, Bk), ca.MX(1, 1), -1.0),
-                               ca.horzcat(Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, NS)))
+            w_blk = ca.vertcat(ca.horzcat(Bk, ca.MX(NX, NS)), ca.horzcat(sc1 * Bk[1, :], 1.0, ca.MX(1, 2)),
+                               ca.horzcat(ca.mtimes(jiz, Bk), ca.MX(1, 1), -1.0, ca.MX(1, 1)),
+                               ca.horzcat(Jmu[:, NU * k:NU * (k + 1)], ca.MX(1, 2), -1.0))
             nxt_blk = ca.vertcat(-ca.DM.eye(NX), ca.DM(3, NX))
             rows.append(ca.horzcat(ca.MX(NX + 3, nw_k * k), x_blk, w_blk, nxt_blk,
                                    ca.MX(NX + 3, nw_k * (n - k - 1))))
@@ -349,8 +437,8 @@ class Sparse:
         lbx, ubx = [dz0], [dz0]
         for k in range(n):
             du_lo, du_hi = _du_box(self.cfg, U[:, k])
-            lbx += [ca.vertcat(du_lo, -_BIG, 0.0), -big]
-            ubx += [ca.vertcat(du_hi, _BIG, _BIG), big]
+            lbx += [ca.vertcat(du_lo, ca.DM(_slacks(self.cfg)[2])), -big]
+            ubx += [ca.vertcat(du_hi, ca.DM.ones(NS) * _BIG), big]
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
         H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
