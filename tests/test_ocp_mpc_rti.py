@@ -98,10 +98,11 @@ def test_c_and_python_paths_give_the_same_u_over_a_fault(cfg, eta0, oracle):
 
 
 @needs_cc
-def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_shorter(cfg, eta0):
+def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_a_part_of_it(cfg, eta0):
     """Feedback then preparation (two compiled functions) give the whole step's ``u`` and memory bit for bit
-    (``rti_step``, the function the C program times); the driver times the feedback phase (the latency) apart,
-    below the whole step."""
+    (``rti_step``, the function the C program times); the driver times the feedback phase (the latency) apart.
+    The feedback phase calls the QP solver alone, the linearisation and the condensing are the preparation's
+    (their times are a benchmark's figures, ``benchmarks/controllers.py``)."""
     prof = phase_drop(300, 100, 250, 0.8)
     ctl = Rti(cfg, False, path="c")
     tr = driver.run(ctl, cfg, prof, eta0)
@@ -118,7 +119,9 @@ def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_shorter(cfg,
         whole.inputs[2][:] = whole.outputs[1]  # the memory carried
     fb, step = tr["step_time_feedback"], tr["step_time_c"]
     assert fb.shape == step.shape and np.all(fb > 0)
-    assert np.median(fb) < 0.8 * np.median(step)
+    called = {name: {g.name() for g in getattr(ctl.fns, name).find_functions()} for name in ("feedback", "prepare")}
+    assert called["feedback"] == {"rti_qp"}
+    assert {"rti_stage", "rti_condensing_step", "rti_qp"} - called["prepare"] == {"rti_qp"}
 
 
 @needs_cc

@@ -466,7 +466,8 @@ class RtiParams(_Section):
     u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")
     levenberg: float = _f(3e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
                           "Gauss-Newton Hessian (the change of u per iteration)")
-    i_limit: float = _f(0.98, "pos", "|i_g| limit of the QP, per unit of i_max (linearised; slack-softened)")
+    i_limit: float = _f(0.93, "pos", "|i_g| limit of the QP, per unit of i_max (linearised; slack-softened; the margin "
+                        "absorbs the error of the linearised norm and of the plan at a fault's clearance)")
     m_limit: float = _f(0.995, "pos", "|m_b + u| limit of the QP, per unit of m_max (linearised)")
     i_penalty: float = _f(100.0, "nonneg", "L1 weight of the |i_g| slack (exact penalty) on top of loss.alpha_i")
     trust_i: float = _f(1.2, "pos", "measured |i_g| above trust_i i_max: fallback to u = 0 (the base controller) "

@@ -442,7 +442,7 @@ class Sparse:
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
         H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
-                "inf": _BIG, "hpipm": {"iter_max": 30}}
+                "inf": _BIG, "hpipm": {"iter_max": 50, "res_g_max": 1e-10, "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-10}}
         sol = ca.conic("rti_qp", "hpipm", {"h": self.sp_h, "a": self.sp_a}, opts)(
             h=H, g=q["g"], a=A, lba=q["lba"], uba=q["uba"], lbx=lbx, ubx=ubx)
         x = sol["x"]
