@@ -256,7 +256,7 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known limitation: on partial-load faults the RTI offset u drifts with the "
                    "current-PI integrators (u plus an integrator shift is a near-flat direction of the 10-step "
-                   "objective); after the fault clears the current peaks at 1.17 i_max (README, 'Controllers')")
+                   "objective); after the fault clears the current peaks at 1.2 i_max (README, 'Results')")
 def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
     from compare.run.scenarios import family

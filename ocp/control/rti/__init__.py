@@ -43,8 +43,8 @@ margin (``i_limit`` < 1) for the error of the linearised norm and of the
 prediction. The modulation's slack ``s_m`` costs ``alpha_i s_m^2 + 100 rti.i_penalty s_m``
 (:func:`~ocp.control.rti.qp._slacks`): every row is soft, so a stale linearisation (a plan made for
 the faulted grid, past the modulation limit after the clearance, which the trust region cannot bring
-back in one step) leaves the QP feasible instead of failing it; with the row hard, 8 of 180 scenarios
-of the suite had failed QPs (503 fallback steps), with it soft 4 (2 steps; ``docs/performance.md``).
+back in one step) leaves the QP feasible instead of failing it; with the row hard, 6 of the suite's 180
+scenarios had fallback steps (503 in all), with it soft 2 (one step each; ``docs/performance.md``).
 
 Trust region: each component of the step ``du`` (the change of ``u`` from the shifted plan) is bounded by
 ``rti.trust_du``. One Gauss-Newton iteration per step trusts a linearisation made for the last
