@@ -179,7 +179,7 @@ def _complete_hpipm_options(code: str) -> str:
     CasADi's code generator for HPIPM fills ``struct d_ocp_qp_ipm_arg`` field by field in a struct on the
     stack, and the HPIPM of the CasADi 3.8 wheel has five fields it does not name (``dual_gap_max``,
     ``lam0_min``, ``t0_min``, ``t0_init``, ``update_fact_exit``): they hold whatever the stack held, and a QP
-    that the plugin solves in 6 iterations ends in generated code as failed (``tests/test_codegen.py``).
+    that the plugin solves ends in generated code as failed (``tests/test_codegen.py``).
     The plugin copies a whole struct set by ``d_ocp_qp_ipm_arg_set_default(mode, ...)``; the same call,
     inserted before the generated assignments of each HPIPM block, makes both pass HPIPM the same options.
     """

@@ -17,7 +17,8 @@ from ocp.model.pi_cascade import norm2
 from ocp.model.backends import CASADI
 from ocp.runtime import codegen
 
-from .qp import FEAS_TOL, LIBS, NO_CODEGEN, NU, NX, SPARSE, Condensed, Layout, Sparse, block_lengths, frame, next_state, predicted
+from .qp import (FEAS_TOL, LIBS, NO_CODEGEN, NU, NX, SPARSE, Condensed, Layout, Sparse, block_lengths, frame,
+                 next_state, predicted)
 
 __all__ = ["RtiFunctions", "rti_functions"]
 

@@ -19,8 +19,8 @@ from ocp.model.params import Config
 from ocp.model.per_unit import state_scale
 from ocp.model.pi_cascade import norm2
 
-__all__ = ["NX", "NU", "FEAS_TOL", "SPARSE", "NO_CODEGEN", "LIBS", "next_state", "predicted", "Layout", "block_lengths", "terminal_cost",
-           "frame", "Condensed", "Sparse"]
+__all__ = ["NX", "NU", "FEAS_TOL", "SPARSE", "NO_CODEGEN", "LIBS", "next_state", "predicted", "Layout", "block_lengths",
+           "terminal_cost", "frame", "Condensed", "Sparse"]
 
 NX, NU, NS = 10, 2, 3
 #: finite stand-in for an absent bound (some QP solvers stall on infinite ones)
@@ -209,8 +209,9 @@ def frame(cfg: Config, s: ca.MX, k: int) -> ca.MX:
 def _slacks(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per slack ``[s_v, s_i, s_m]`` (of the v_dc band, the |i_g| limit and the |m_b + u| limit, per unit):
     the quadratic weight (the loss's ``alpha_v, alpha_i``; ``alpha_i`` for the modulation too), the L1 weight
-    (the exact penalty ``rti.i_penalty`` on the two limits) and the lower bound. Every row of the QP is soft,
-    so that no linearisation, however stale, makes it infeasible."""
+    (the exact penalty ``rti.i_penalty`` on the current, 100 times it on the modulation, which the plant cannot
+    exceed) and the lower bound. Every row of the QP is soft, so that no linearisation, however stale, makes
+    it infeasible."""
     w, r = cfg.loss, cfg.rti
     return (np.array([2 * w.alpha_v, 2 * w.alpha_i, 2 * w.alpha_i]), np.array([0.0, r.i_penalty, 100 * r.i_penalty]),
             np.array([-_BIG, 0.0, 0.0]))
@@ -433,16 +434,16 @@ class Sparse:
         q = self._split(mem)
         Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
         dz0 = z0 - Z[:, 0]
-        big = ca.DM.ones(NX) * _BIG
+        big, s_lo = ca.DM.ones(NX) * _BIG, ca.DM(_slacks(self.cfg)[2])
         lbx, ubx = [dz0], [dz0]
         for k in range(n):
             du_lo, du_hi = _du_box(self.cfg, U[:, k])
-            lbx += [ca.vertcat(du_lo, ca.DM(_slacks(self.cfg)[2])), -big]
+            lbx += [ca.vertcat(du_lo, s_lo), -big]
             ubx += [ca.vertcat(du_hi, ca.DM.ones(NS) * _BIG), big]
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
         H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
-                "inf": _BIG, "hpipm": {"iter_max": 50, "res_g_max": 1e-10, "res_b_max": 1e-10, "res_d_max": 1e-10, "res_m_max": 1e-10}}
+                "inf": _BIG, "hpipm": {"iter_max": 50, **{f"res_{k}_max": 1e-10 for k in "gbdm"}}}
         sol = ca.conic("rti_qp", "hpipm", {"h": self.sp_h, "a": self.sp_a}, opts)(
             h=H, g=q["g"], a=A, lba=q["lba"], uba=q["uba"], lbx=lbx, ubx=ubx)
         x = sol["x"]
