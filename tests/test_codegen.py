@@ -156,7 +156,8 @@ def test_hpipm_options_get_their_defaults_before_the_generated_assignments():
 
 
 def test_generated_hpipm_solves_the_qp_its_plugin_solves():
-    """The RTI's stage-structured QP through HPIPM: generated C returns success and the plugin's ``u``."""
+    """The RTI's stage-structured QP through HPIPM: generated C returns success and the plugin's ``u`` (the QP
+    re-prepared in the feedback phase, as after a grid event)."""
     from ocp.control.grid_predictor import SequenceEstimator
     from ocp.control.rti.phases import rti_functions
     from ocp.model.params import Config
@@ -165,7 +166,8 @@ def test_generated_hpipm_solves_the_qp_its_plugin_solves():
     cfg = cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver="hpipm"))
     fns = rti_functions(cfg, False)
     eta = steady_state.operating_point(cfg)
-    d_in = SequenceEstimator(cfg).update(np.array([cfg.drive.tau_l, 0.7 * cfg.drive.V_g, 0.0]))  # a deep sag
+    seq = SequenceEstimator(cfg).update(np.array([cfg.drive.tau_l, 0.7 * cfg.drive.V_g, 0.0]))  # a deep sag
+    d_in = fns.d_in(None, seq, 0, fresh=True)
     moved = eta.copy()
     moved[1] *= 0.98
     mem = np.asarray(fns.init(eta, d_in)).ravel()

@@ -1,6 +1,7 @@
 """Real-time-iteration NMPC: C and Python paths agree, the QP fallback, and the first fault of the test profile."""
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -14,6 +15,13 @@ from ocp.model.params import ConfigError, RtiParams
 from ocp.model.scenarios import phase_drop
 
 needs_cc = pytest.mark.skipif(codegen.compiler() is None, reason="no C compiler: the Python path runs instead")
+
+
+def _held(cfg, v_a: float) -> np.ndarray:
+    """The causal RTI's ``d_in`` for a balanced grid whose vector is ``(v_a, 0)``, no event."""
+    from ocp.control.grid_predictor import held_sequences
+
+    return np.concatenate([held_sequences(np.array([0.0, v_a, 0.0]), cfg), [0.0]])
 
 
 def mpc_rti_rollout(cfg, profile, eta0, *, oracle, path="auto", plant_cfg=None, time_program=False):
@@ -74,7 +82,7 @@ def test_a_stale_plan_over_the_modulation_limit_leaves_the_qp_feasible(cfg, eta0
     cannot bring back in one step: every row of the QP is soft, so the QP is solved (no fallback), its step
     stays in the trust region and moves |u| down, and the modulation slack carries the rest."""
     ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
-    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])
+    d = _held(cfg, 3150.0)
     _, sol, ok = ctl.feedback(eta0, d, ctl.init(eta0, d))
     sol = np.asarray(sol).ravel()
     n, nz = ctl.horizon, 10 * (ctl.horizon + 1)
@@ -101,8 +109,9 @@ def test_c_and_python_paths_give_the_same_u_over_a_fault(cfg, eta0, oracle):
 def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_a_part_of_it(cfg, eta0):
     """Feedback then preparation (two compiled functions) give the whole step's ``u`` and memory bit for bit
     (``rti_step``, the function the C program times); the driver times the feedback phase (the latency) apart.
-    The feedback phase calls the QP solver alone, the linearisation and the condensing are the preparation's
-    (their times are a benchmark's figures, ``benchmarks/controllers.py``)."""
+    Without ``rti.refresh`` the feedback phase calls the QP solver alone, the linearisation and the condensing
+    are the preparation's (their times are a benchmark's figures, ``benchmarks/controllers.py``); with it the
+    feedback holds them too, for the steps after a grid event."""
     prof = phase_drop(300, 100, 250, 0.8)
     ctl = Rti(cfg, False, path="c")
     tr = driver.run(ctl, cfg, prof, eta0)
@@ -119,9 +128,14 @@ def test_the_split_step_is_the_whole_step_and_its_feedback_phase_is_a_part_of_it
         whole.inputs[2][:] = whole.outputs[1]  # the memory carried
     fb, step = tr["step_time_feedback"], tr["step_time_c"]
     assert fb.shape == step.shape and np.all(fb > 0)
-    called = {name: {g.name() for g in getattr(ctl.fns, name).find_functions()} for name in ("feedback", "prepare")}
-    assert called["feedback"] == {"rti_qp"}
-    assert {"rti_stage", "rti_condensing_step", "rti_qp"} - called["prepare"] == {"rti_qp"}
+    plain = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, refresh=False, codegen=False)), False)
+    def called(f: Any) -> set[str]:
+        return {g.name() for g in f.find_functions()}
+
+    prep = {"rti_stage", "rti_condensing_step"}
+    assert called(plain.feedback) == {"rti_qp"} and prep <= called(plain.prepare)
+    assert prep | {"rti_qp"} <= called(ctl.fns.feedback)
+
 
 
 @needs_cc
@@ -148,7 +162,7 @@ def test_generated_c_has_no_machine_specific_flags():
 
 def test_a_failed_qp_falls_back_to_the_base_controller(cfg, eta0):
     ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, codegen=False)), False)
-    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])  # the sequence estimate of a balanced grid
+    d = _held(cfg, 3150.0)  # the sequence estimate of a balanced grid
     mem = ctl.init(eta0, d)
     u, _, ok = ctl.step(eta0, d, mem)
     assert float(ok[0]) == 1.0
@@ -181,7 +195,7 @@ def test_a_qp_that_fails_in_generated_c_is_a_failure_not_the_last_output():
 def test_the_fallback_holds_until_the_current_is_below_trust_release(cfg, eta0):
     """``rti.trust_release`` < ``trust_i``: after a fallback a current between the two keeps u = 0; without the
     hysteresis (the default, trust_release = trust_i) the same current is trusted."""
-    d = np.array([0.0, 3150.0, 0.0, 0.0, 0.0])
+    d = _held(cfg, 3150.0)
     far, mid = eta0.copy(), eta0.copy()
     far[2] = 1.01 * cfg.rti.trust_i * cfg.drive.i_max
     mid[2] = 0.5 * (1.0 + cfg.rti.trust_i) * cfg.drive.i_max  # above trust_release = 1, below trust_i
@@ -209,27 +223,27 @@ def test_first_fault_of_the_test_profile(cfg, eta0):
 
 
 @needs_cc
-def test_the_trust_region_carries_a_deep_sag_through_its_clearance(cfg):
-    """``rti.trust_du``: a symmetric sag to 20 % for 300 ms, causal. With the trust region the step after the
-    clearance stays on the shifted plan: no fallback, |i_g| at most 1.05 i_max, v_dc above the base's minimum;
-    without it (1e3) the one Gauss-Newton step of the stale linearisation jumps to the u_max box and the
-    current trips the fallback."""
-    from compare.run.controllers import run_base
+def test_the_trust_region_and_the_refresh_carry_a_two_phase_sag_through_its_clearance(cfg):
+    """Two phases at 10 % for 300 ms, causal. With the shipped settings: no fallback, |i_g| at most 1.05 i_max,
+    v_dc above 4 800 V (the base's minimum is 4 152 V). Without the trust region (``rti.trust_du = 1e3``) the one
+    Gauss-Newton step of a linearisation made for the faulted grid leaves the region where it holds and the
+    current trips the fallback; without ``rti.refresh`` the QP prepared at the step before the clearance still
+    predicts the faulted grid, the current collapses for three steps while the plan catches up and v_dc falls
+    below 4 700 V."""
     from compare.run.scenarios import family
     from ocp.model.steady_state import initial_state
 
-    sc = [s for s in family(cfg, "symmetric") if s.name == "symmetric_0.80"][0]
+    sc = [s for s in family(cfg, "two_phase") if s.name == "two_phase_0.90"][0]
     eta0 = initial_state(cfg, sc.profile)
-    base = trajectory_metrics(run_base(cfg, sc.profile, eta0), cfg)
     runs = {}
-    for trust in (cfg.rti.trust_du, 1e3):
-        c = cfg.replace(rti=dataclasses.replace(cfg.rti, trust_du=trust))
+    for name, change in (("shipped", {}), ("no trust region", {"trust_du": 1e3}), ("no refresh", {"refresh": False})):
+        c = cfg.replace(rti=dataclasses.replace(cfg.rti, **change))
         tr = mpc_rti_rollout(c, sc.profile, eta0, oracle=False)
-        runs[trust] = (int((~tr["solver_success"]).sum()), trajectory_metrics(tr, cfg))
-    fallbacks, m = runs[cfg.rti.trust_du]
-    assert fallbacks == 0
-    assert m["i_g_max"] <= 1.05 * cfg.drive.i_max and m["v_dc_min"] >= base["v_dc_min"]
-    assert runs[1e3][0] > 0
+        runs[name] = (int((~tr["solver_success"]).sum()), trajectory_metrics(tr, cfg))
+    fallbacks, m = runs["shipped"]
+    assert fallbacks == 0 and m["i_g_max"] <= 1.05 * cfg.drive.i_max and m["v_dc_min"] >= 4800.0
+    assert runs["no trust region"][0] > 0
+    assert runs["no refresh"][1]["v_dc_min"] < 4700.0
 
 
 def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
@@ -241,7 +255,7 @@ def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
 
 def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
     """One step from the same guess: the uncondensed QP (hpipm) and the condensed one (daqp) agree."""
-    d = np.array([0.0, 0.4 * cfg.drive.V_g, 0.0, 0.0, 0.0])  # a deep symmetric sag: the QP has work to do
+    d = _held(cfg, 0.4 * cfg.drive.V_g)  # a deep symmetric sag: the QP has work to do
     us = []
     for solver in ("daqp", "hpipm"):
         ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False)), False)
@@ -256,7 +270,8 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known limitation: on partial-load faults the RTI offset u drifts with the "
                    "current-PI integrators (u plus an integrator shift is a near-flat direction of the 10-step "
-                   "objective); after the fault clears the current peaks at 1.2 i_max (README, 'Results')")
+                   "objective); after the fault clears u stays near 1 for the rest of the run, holding the wound-up "
+                   "integrators (README, 'Results')")
 def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
     from compare.run.scenarios import family

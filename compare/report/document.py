@@ -177,23 +177,28 @@ def _step_times(records: list[dict[str, Any]], h: float) -> str:
 def _prediction_table(records: list[dict[str, Any]], cfg: Config) -> str:
     """Per family: RMS grid-voltage prediction error over the horizon of the causal predictors.
 
-    From the scenarios' disturbances alone (no controller run): per scenario the mean, over the steps
-    whose horizon of ``rti.horizon`` steps touches a fault, of the RMS error of
-    :func:`ocp.control.grid_predictor.prediction_errors`, and the same over the steps of a fault from a quarter
-    period after its onset to a horizon before its end; then the mean and the largest over the family.
+    From the scenarios' disturbances alone (no controller run; the plant's grid, which may be off the model's
+    voltage and frequency): per scenario the mean, over the steps whose horizon of ``rti.horizon`` steps
+    touches a fault (on a scenario without one: every step from a half period on, when the estimator has
+    its first full fit), of the RMS error of :func:`ocp.control.grid_predictor.prediction_errors`, and the
+    same over the steps of a fault from a quarter period after its onset to a horizon before its end; then
+    the mean and the largest over the family.
     """
     n, q = cfg.rti.horizon, cfg.drive.steps_per_period // 4
     rows = []
     names = {r["scenario"] for r in records}
     for fam in dict.fromkeys(r["family"] for r in records):
-        scs = [sc for sc in family(cfg, fam) if sc.name in names and sc.profile.faults]
+        scs = [sc for sc in family(cfg, fam) if sc.name in names]
         if not scs:
             continue
         touch: dict[str, list[float]] = {"held": [], "sequences": []}
         inside: dict[str, list[float]] = {"held": [], "sequences": []}
         for sc in scs:
-            e = prediction_errors(disturbance(sc.profile, cfg.drive), n, cfg)
-            mask = np.convolve(sc.profile.fault_mask(), np.ones(n), "full")[n - 1:n - 1 + e["held"].size] > 0
+            e = prediction_errors(disturbance(sc.profile, (sc.plant_cfg(cfg) or cfg).drive), n, cfg)
+            if sc.profile.faults:
+                mask = np.convolve(sc.profile.fault_mask(), np.ones(n), "full")[n - 1:n - 1 + e["held"].size] > 0
+            else:
+                mask = np.arange(e["held"].size) >= 2 * q
             steady = np.zeros_like(mask)
             for f in sc.profile.faults:
                 steady[f.start + q:max(f.start + q, f.end - n)] = True
@@ -204,7 +209,7 @@ def _prediction_table(records: list[dict[str, Any]], cfg: Config) -> str:
         rows.append([fam, len(scs), *[f(touch[k]) for k in ("held", "sequences") for f in (np.mean, np.max)],
                      *[_nan(np.mean, np.array(inside[k])) for k in ("held", "sequences")]])
     if not rows:
-        return "No scenario of this run has a fault."
+        return "No scenario in this run."
     return _md_table(["family", "scenarios", "held vector mean [V]", "held vector worst [V]", "sequences mean [V]",
                       "sequences worst [V]", "held, inside the fault [V]", "sequences, inside the fault [V]"], rows)
 
@@ -409,10 +414,12 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "## Causal grid-voltage prediction\n",
            f"RMS error of the predicted grid voltage over a horizon of {cfg.rti.horizon} steps "
            f"(`rti.horizon`), from the scenarios' disturbances alone: the held vector (the measured vector "
-           "rotating at the nominal frequency) and the positive and negative sequence of `ocp.control.grid_predictor` "
-           "(what `mpc` and `mpc-rti` predict with). Per scenario the mean over the steps whose horizon touches "
-           "a fault (including the steps before an onset or a clearance that no causal prediction can know), "
-           "then the mean and the worst scenario of the family; 'inside the fault': the steps from a quarter "
+           "rotating at the nominal frequency) and the sequences of `ocp.control.grid_predictor` (the "
+           "fundamental's positive and negative sequence, those of the harmonics of `predictor.harmonics` and the "
+           "drift of the positive sequence: what `mpc` and `mpc-rti` predict with), on the plant's grid. Per "
+           "scenario the mean over the steps whose horizon touches a fault (including the steps before an onset "
+           "or a clearance that no causal prediction can know; a scenario without a fault: every step from a "
+           "half period on, the grid off its nominal voltage or frequency or distorted), then the mean and the worst scenario of the family; 'inside the fault': the steps from a quarter "
            "period after an onset to a horizon before the clearance.\n", _prediction_table(records, cfg), "",
            "## Spectrum of i_g during the first fault of the test profile\n",
            "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "

@@ -1,35 +1,44 @@
-"""Causal prediction of an unbalanced grid voltage from its measurements: the positive and negative sequence.
+"""Causal prediction of an unbalanced, distorted grid voltage from its measurements: its rotating sequences.
 
-A three-wire grid voltage in the alpha-beta plane is the sum of a positive sequence ``v+`` rotating
-forwards and a negative sequence ``v-`` rotating backwards at the grid frequency ``w`` (a zero sequence
-does not reach alpha-beta); with ``theta = w h`` per step,
+A three-wire grid voltage in the alpha-beta plane is a sum of sequences, each a vector rotating at a
+multiple ``o`` of the grid frequency ``w``: the fundamental's positive (``o = +1``) and negative (``o = -1``)
+sequence, and for each harmonic ``n`` of ``predictor.harmonics`` a forwards (``+n``) and a backwards (``-n``)
+one (a balanced 5th harmonic is ``-5`` alone, a balanced 7th ``+7``; a fault unbalances them too; a zero
+sequence does not reach alpha-beta). With ``theta = w h`` per step and ``v_o(t)`` each sequence at step ``t``,
 
-    v(t - j) = R(-theta j) v+(t) + R(theta j) v-(t),      v(t + k) = R(theta k) v+(t) + R(-theta k) v-(t).
+    v(t - j) = sum_o R(-o theta j) v_o(t),      v(t + k) = sum_o R(o theta k) v_o(t).
 
-Estimator (:class:`SequenceEstimator`), in steady state: **quarter-period delayed-signal cancellation**
-(DSC) on the newest sample and the one ``q = steps_per_period / 4`` steps earlier; with
-``R(theta q) = J`` (the rotation by +90 degrees) this is ``v+ = (v(t) + J v(t - q)) / 2``,
-``v- = (v(t) - J v(t - q)) / 2``. Chosen over a DSOGI or a least-squares fit over a half period
-because it is exact (to rounding) as soon as a fault of constant shape has lasted a quarter period,
-costs a few multiplications per step, has nothing to tune and no filter state (only a delay line of
-``q + 1`` samples). For a ``q`` that is not a quarter period exactly the same two-sample solve
-(:func:`_solve_matrix`) uses the true angle ``theta q``.
+Estimator (:class:`SequenceEstimator`), a **least-squares fit of these identities to the samples since the
+last event**:
 
-After an event, when the delayed sample straddles it and no two-sample estimate is right: an event is
-a measured sample that differs from the one-step prediction of the previous estimate by more than
-``tol`` (an onset, a clearance, a change of depth); it is tested once a fit exists. At the event step the prediction is the **held
-vector** (the measured vector rotating at the nominal frequency: ``v+ = v(t)``, ``v- = 0``; exact for
-the balanced grid a clearance returns to); from the next step on, until the event is ``q`` steps old,
-a **least-squares fit** of ``v+, v-`` to the samples since the event (the same identity, 2 to ``q``
-samples). On the noise-free disturbances of the suite that fit is exact from the second sample after
-the event; a measurement with noise would want a longer minimum window (``min_fit``). The held vector
-of :func:`held_sequences` (what ``ocp.control.mpc`` predicted before) is the same prediction with ``v- = 0``
-throughout.
+- with a **half period** of samples (``W = steps_per_period / 2``): every sequence at once. Over a half
+  period the sequences of odd orders are orthogonal (their orders differ by an even number), so the fit
+  rejects what it does not model as well as a half-period DFT, and it is exact (to rounding) as soon as a
+  fault of constant shape has lasted a half period. Chosen over a quarter-period delayed-signal
+  cancellation (DSC), which is exact after a quarter period for the fundamental alone but puts the 5th
+  and 7th harmonic wholly into its negative sequence (measured on the suite's healthy grid with 3 % of 5th
+  and 2 % of 7th: 229 V RMS over a 10-step horizon, against 169 V for the held vector), and over a DSOGI,
+  which has a filter state and gains to tune and is exact only asymptotically;
+- with fewer samples (``min_fit`` to ``W - 1``, after an event): the fundamental's two sequences alone,
+  fitted to the samples less the harmonics of the last half-period fit carried forward (each rotating at
+  its order); on a grid without distortion this is exact from the second sample after the event;
+- with fewer than ``min_fit`` samples (the event step): the **held vector** (``v+ = v(t)`` less the carried
+  harmonics, ``v- = 0``; exact for the balanced grid that a clearance returns to).
 
-A prediction is a 5-vector ``s = [tau_l, v+_a, v+_b, v-_a, v-_b]`` (N m, V, V, V, V), the load
-torque held; :func:`predict` extrapolates it (numpy, (n, 3) ``[tau_l, v_a, v_b]`` per step), and
-:func:`predicted_step` is the one formula behind it, also for CasADi expressions (the RTI step takes
-``s`` as its causal input).
+An event is a measured sample off the one-step prediction of the previous estimate by more than
+``predictor.event_tol`` (an onset, a clearance, a change of depth). The threshold sits above what a
+healthy grid leaves in one step after a half-period fit (a frequency 0.5 % off: 4e-4 of the phase
+amplitude; the fit's drift term takes most of it) and below any fault worth a new fit (a phase falling by
+1.5 %). Within a half period of an event the threshold is ``predictor.event_tol_refit``: the harmonics
+carried over it are off when the fault scaled them (a phase-C loss with 3 % of 5th and 2 % of 7th
+harmonic: 1.0-1.5 % per step), and a tighter test would restart the fit every few steps and never reach
+the half-period fit that resolves them. It is tested once a fit exists, and on a grid with modelled
+harmonics only after the first half-period fit (before it the unmodelled harmonics would trigger it). The held vector of :func:`held_sequences` is the prediction of a controller that knows no unbalance.
+
+A prediction is a vector ``s = [tau_l, v_+1 (2), v_-1 (2), v_+n1 (2), v_-n1 (2), ...]`` (N m, then V) of
+:func:`n_sequences` entries, the load torque held; :func:`predict` extrapolates it (numpy, (n, 3)
+``[tau_l, v_a, v_b]`` per step), and :func:`predicted_step` is the one formula behind it, also for CasADi
+expressions (the RTI step takes ``s`` as its causal input).
 """
 
 from __future__ import annotations
@@ -40,103 +49,154 @@ from typing import Any
 import numpy as np
 
 from ocp.model.frames import rotate
-from ocp.model.params import Config
+from ocp.model.params import Config, ConfigError, DriveParams
+from ocp.model.scenarios import Profile, grid_history
 
-__all__ = ["NS", "SequenceEstimator", "held_sequences", "predict", "predicted_step", "sequence_estimates",
-           "prediction_errors", "EVENT_TOL"]
+__all__ = ["SequenceEstimator", "held_sequences", "n_sequences", "predict", "predicted_step", "prediction_errors",
+           "sequence_estimates", "sequence_orders", "synchronised"]
 
-#: entries of a sequence estimate ``[tau_l, v+_a, v+_b, v-_a, v-_b]``
-NS = 5
-#: an event: a sample off the previous estimate's one-step prediction by more than this, per unit of the
-#: nominal phase amplitude sqrt(2/3) V_g (the suite's disturbances are exact to ~1e-13 of it)
-EVENT_TOL = 1e-4
+
+def sequence_orders(cfg: Config) -> tuple[int, ...]:
+    """Signed orders of the estimated sequences: ``(1, -1, n1, -n1, n2, -n2, ...)``."""
+    return (1, -1, *[o for n in cfg.predictor.harmonic_orders() for o in (n, -n)])
+
+
+def n_sequences(cfg: Config) -> int:
+    """Entries of an estimate ``s``: the load torque, two per sequence and two of the positive sequence's drift."""
+    return 3 + 2 * len(sequence_orders(cfg))
 
 
 def predicted_step(s: Any, k: Any, cfg: Config) -> tuple[Any, Any, Any]:
-    """``(tau_l, v_a, v_b)`` ``k`` steps after the estimate ``s`` (5,): the sequences rotated each their own way.
+    """``(tau_l, v_a, v_b)`` ``k`` steps after the estimate ``s`` (:func:`n_sequences`,): each sequence rotated
+    by its order, plus the positive sequence's drift ``c`` as ``k R(theta k) J c``.
 
     ``s`` may hold floats, numpy arrays or CasADi expressions; ``k`` is a number of steps (int or array).
     """
-    ang = cfg.drive.w_grid * cfg.drive.h * (np.asarray(k, dtype=float) if np.ndim(k) else float(k))
-    pa, pb = rotate(s[1], s[2], ang)
-    na, nb = rotate(s[3], s[4], -ang)
-    return s[0], pa + na, pb + nb
+    k = np.asarray(k, dtype=float) if np.ndim(k) else float(k)
+    ang = cfg.drive.w_grid * cfg.drive.h * k
+    orders = sequence_orders(cfg)
+    a: Any = 0.0
+    b: Any = 0.0
+    for i, o in enumerate(orders):
+        ra, rb = rotate(s[1 + 2 * i], s[2 + 2 * i], o * ang)
+        a, b = a + ra, b + rb
+    ca_, cb = rotate(s[1 + 2 * len(orders)], s[2 + 2 * len(orders)], ang)
+    return s[0], a - k * cb, b + k * ca_
 
 
 def predict(s: np.ndarray, n: int, cfg: Config) -> np.ndarray:
-    """(n, 3) predicted ``[tau_l, v_a, v_b]`` on steps ``t .. t+n-1`` from the estimate ``s`` (5,) of step ``t``."""
+    """(n, 3) predicted ``[tau_l, v_a, v_b]`` on steps ``t .. t+n-1`` from the estimate ``s`` of step ``t``."""
     tau, a, b = predicted_step(np.asarray(s, dtype=float), np.arange(n), cfg)
     return np.column_stack([np.full(n, tau), a, b])
 
 
-def held_sequences(d_t: np.ndarray) -> np.ndarray:
-    """(5,) the held-vector estimate of the measurement ``d_t = [tau_l, v_a, v_b]``: ``v+ = v``, ``v- = 0``."""
-    return np.array([d_t[0], d_t[1], d_t[2], 0.0, 0.0])
+def held_sequences(d_t: np.ndarray, cfg: Config) -> np.ndarray:
+    """The held-vector estimate of the measurement ``d_t = [tau_l, v_a, v_b]``: ``v+ = v``, every other sequence 0."""
+    s = np.zeros(n_sequences(cfg))
+    s[:3] = d_t
+    return s
 
 
-def _solve_matrix(delays: np.ndarray, theta: float) -> np.ndarray:
-    """(4, 2 m) least-squares solution map of ``v(t - j) = R(-theta j) v+ + R(theta j) v-`` over ``delays`` (m,)."""
-    rows = []
-    for j in delays:
-        c, s_ = np.cos(theta * j), np.sin(theta * j)
-        rot_m, rot_p = np.array([[c, s_], [-s_, c]]), np.array([[c, -s_], [s_, c]])
-        rows.append(np.hstack([rot_m, rot_p]))
-    return np.linalg.pinv(np.vstack(rows))
+def _delay_rows(orders: tuple[int, ...], delays: np.ndarray, theta: float) -> np.ndarray:
+    """(2 m, 2 len(orders)) the map from the sequences at step ``t`` to the samples ``v(t - j)``, ``j`` in
+    ``delays`` (m,)."""
+    out = np.zeros((2 * delays.size, 2 * len(orders)))
+    for r, j in enumerate(delays):
+        for c, o in enumerate(orders):
+            ang = -o * theta * j
+            out[2 * r:2 * r + 2, 2 * c:2 * c + 2] = [[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]
+    return out
 
 
 class SequenceEstimator:
-    """The causal estimate of the positive and negative sequence, one measurement at a time.
+    """The causal estimate of the grid voltage's sequences, one measurement at a time.
 
     Parameters
     ----------
-    cfg : the drive (``f_grid``, ``h``, ``V_g``)
-    tol : event threshold, per unit of the nominal phase amplitude (default :data:`EVENT_TOL`)
-    min_fit : fewest samples since an event for the least-squares fit (below: the held vector)
+    cfg : the drive (``f_grid``, ``h``, ``V_g``) and ``cfg.predictor`` (harmonics, event threshold, ``min_fit``)
 
-    Call :meth:`update` with each measured ``d_t`` (3,) in turn; it returns the estimate ``s_t`` (5,).
-    ``since_event`` counts the samples since the last event (the first sample counts as one).
+    Call :meth:`update` with each measured ``d_t`` (3,) in turn; it returns the estimate ``s_t``
+    (:func:`n_sequences`,). ``since_event`` counts the samples since the last event (the first sample counts as
+    one).
     """
 
-    def __init__(self, cfg: Config, tol: float = EVENT_TOL, min_fit: int = 2):
-        p = cfg.drive
-        if min_fit < 2:
-            raise ValueError(f"min_fit = {min_fit} is invalid: a fit of two sequences needs >= 2 samples")
+    def __init__(self, cfg: Config):
+        p, pp = cfg.drive, cfg.predictor
         self.cfg = cfg
-        self.q = max(1, p.steps_per_period // 4)
+        self.orders = sequence_orders(cfg)
+        self.window = max(2, p.steps_per_period // 2)
         self.theta = p.w_grid * p.h
-        self.tol = tol * np.sqrt(2.0 / 3.0) * p.V_g
-        self.min_fit = min_fit
-        self._dsc = _solve_matrix(np.array([0, self.q]), self.theta)
-        self._fit = {m: _solve_matrix(np.arange(m), self.theta) for m in range(min_fit, self.q + 1)}
-        self._buf: deque[np.ndarray] = deque(maxlen=self.q + 1)  # newest first
-        self._last = np.zeros(NS)
+        amp = np.sqrt(2.0 / 3.0) * p.V_g
+        self.tol, self.tol_refit = pp.event_tol * amp, pp.event_tol_refit * amp
+        self.min_fit = min(pp.min_fit, self.window)
+        delays = np.arange(self.window)
+        # the drift c of the positive sequence (a grid off the nominal frequency by d rad per step: c = d v+):
+        # v(t - j) holds -j R(-theta j) J c
+        drift = -delays.repeat(2)[:, None] * _delay_rows((1,), delays, self.theta) @ np.array([[0.0, -1.0],
+                                                                                                [1.0, 0.0]])
+        full = np.hstack([_delay_rows(self.orders, delays, self.theta), drift])
+        if np.linalg.matrix_rank(full) < full.shape[1]:
+            raise ConfigError(f"predictor.harmonics = {pp.harmonics!r} is invalid: over a half period of "
+                              f"{self.window} steps its sequences are not distinguishable (an order aliases "
+                              "another at this sampling rate)")
+        self._joint = np.linalg.pinv(full)
+        harm = self.orders[2:]
+        # per number of samples m: the fundamental's fit, and the carried harmonics' share of the samples
+        self._fit = {m: np.linalg.pinv(_delay_rows((1, -1), np.arange(m), self.theta))
+                     for m in range(self.min_fit, self.window)}
+        self._harm_rows = {m: _delay_rows(harm, np.arange(m), self.theta) for m in range(1, self.window)}
+        ang = np.array(harm, dtype=float) * self.theta
+        self._harm_step = [np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) for a in ang]
+        self._harm = np.zeros(2 * len(harm))  # the harmonics' sequences at the newest sample
+        self._tested = not harm  # event tests wait for the first half-period fit where harmonics are modelled
+        self._buf: deque[np.ndarray] = deque(maxlen=self.window)  # newest first
+        self._last = np.zeros(n_sequences(cfg))
         self.since_event = 0
 
     def update(self, d_t: np.ndarray) -> np.ndarray:
-        """The estimate ``[tau_l, v+_a, v+_b, v-_a, v-_b]`` (5,) after the measurement ``d_t`` (3,)."""
+        """The estimate ``[tau_l, v_+1, v_-1, ...]`` (:func:`n_sequences`,) after the measurement ``d_t`` (3,)."""
         d_t = np.asarray(d_t, dtype=float)
         v = d_t[1:3]
-        if self.since_event >= self.min_fit:  # the last estimate was a fit: does the new sample follow it?
+        for i, rot in enumerate(self._harm_step):  # the carried harmonics one step on
+            self._harm[2 * i:2 * i + 2] = rot @ self._harm[2 * i:2 * i + 2]
+        if self._tested and self.since_event >= self.min_fit:  # the last estimate was a fit: does v follow it?
             _, pa, pb = predicted_step(self._last, 1, self.cfg)
-            if np.hypot(v[0] - pa, v[1] - pb) > self.tol:
+            if np.hypot(v[0] - pa, v[1] - pb) > (self.tol if self.since_event >= self.window else self.tol_refit):
                 self._buf.clear()
                 self.since_event = 0
         self._buf.appendleft(v)
         self.since_event += 1
-        m = self.since_event
-        if m > self.q:
-            seq = self._dsc @ np.concatenate([self._buf[0], self._buf[self.q]])
-        elif m >= self.min_fit:
-            seq = self._fit[m] @ np.concatenate(list(self._buf)[:m])
-        else:
-            seq = np.array([v[0], v[1], 0.0, 0.0])
+        m = min(self.since_event, self.window)
+        samples = np.concatenate(list(self._buf)[:m])
+        if m == self.window:
+            seq = self._joint @ samples
+            self._harm = seq[4:-2].copy()
+            self._tested = True
+        else:  # after an event: the fundamental, no drift
+            rest = samples - self._harm_rows[m] @ self._harm if self._harm.size else samples
+            fund = self._fit[m] @ rest if m >= self.min_fit else np.array([rest[0], rest[1], 0.0, 0.0])
+            seq = np.concatenate([fund, self._harm, np.zeros(2)])
+        # anchored at the newest sample: what the fit leaves of it goes to the positive sequence, so that the
+        # prediction starts at the measurement
+        seq[:2] += v - seq[:-2].reshape(-1, 2).sum(axis=0)
         self._last = np.concatenate([d_t[:1], seq])
         return self._last.copy()
 
 
-def sequence_estimates(d: np.ndarray, cfg: Config, **options: Any) -> np.ndarray:
-    """(T, 5) the causal estimate of every step of a disturbance ``d`` (T, 3) (row t uses rows 0..t only)."""
-    est = SequenceEstimator(cfg, **options)
+def synchronised(cfg: Config, profile: Profile, plant: DriveParams) -> SequenceEstimator:
+    """An estimator that has seen the half period of grid voltage before ``profile`` starts, on the ``plant``'s
+    grid (a drive synchronises to the grid before it enables its controller; started cold on a distorted grid,
+    the fundamental-only fits of the first half period are off by about the distortion)."""
+    est = SequenceEstimator(cfg)
+    for row in grid_history(profile, plant, est.window):
+        est.update(row)
+    return est
+
+
+def sequence_estimates(d: np.ndarray, cfg: Config) -> np.ndarray:
+    """(T, :func:`n_sequences`) the causal estimate of every step of a disturbance ``d`` (T, 3) (row t uses rows
+    0..t only)."""
+    est = SequenceEstimator(cfg)
     return np.array([est.update(row) for row in d])
 
 
@@ -159,8 +219,9 @@ def prediction_errors(d: np.ndarray, n: int, cfg: Config) -> dict[str, np.ndarra
     true = np.lib.stride_tricks.sliding_window_view(d[:, 1:3], n, axis=0)  # (starts, 2, n)
     k = np.arange(n)[None, :]
     out = {}
-    for name, est in (("held", np.array([held_sequences(row) for row in d])), ("sequences", sequence_estimates(d, cfg))):
+    for name, est in (("held", np.array([held_sequences(row, cfg) for row in d])),
+                      ("sequences", sequence_estimates(d, cfg))):
         e = est[:starts, :, None]
-        _, a, b = predicted_step([e[:, i] for i in range(NS)], k, cfg)
+        _, a, b = predicted_step([e[:, i] for i in range(est.shape[1])], k, cfg)
         out[name] = np.sqrt(np.mean((a - true[:, 0]) ** 2 + (b - true[:, 1]) ** 2, axis=1))
     return out

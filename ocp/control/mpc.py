@@ -9,12 +9,13 @@ as the warm start of the next step. The shaft trajectory ``w``, ``tau_m`` over
 the horizon, which ``u`` cannot change, is predicted by simulating the closed
 loop on the predicted disturbance.
 
-- **causal** (``make_mpc``): the grid voltage predicted from its positive and
-  negative sequence, estimated from the measurements up to ``t``
+- **causal** (``make_mpc``): the grid voltage predicted from its sequences (the
+  fundamental's positive and negative sequence and the harmonics of
+  ``predictor.harmonics``), estimated from the measurements up to ``t``
   (:mod:`ocp.control.grid_predictor`: exact once a fault of constant shape has lasted a
-  quarter period, a fit to the samples since an onset or a clearance before
-  that), each rotating its own way over the horizon; the measured load torque
-  held constant.
+  half period, a fit of the fundamental to the samples since an onset or a clearance
+  before that), each rotating by its order over the horizon; the measured load
+  torque held constant.
 - **oracle** (``make_mpc_oracle``): the true future ``d_{t..t+N-1}``; past the end
   of the profile the grid continues as the profile's last event leaves it.
 
@@ -40,7 +41,7 @@ from ocp.model.params import Config
 from ocp.model.scenarios import Profile, disturbance
 from ocp.optimal.nlp import PlantNlp, build_nlp
 
-from .grid_predictor import SequenceEstimator, predict
+from .grid_predictor import predict, synchronised
 
 __all__ = ["Mpc", "make_mpc", "make_mpc_oracle"]
 
@@ -77,11 +78,12 @@ class Mpc:
 
     def reset(self, eta0: np.ndarray, profile: Profile, plant: Config) -> None:
         """A cold start; the oracle reads the future of ``plant``'s disturbance (its grid may be off the model's
-        V_g, f_grid), the causal controller starts its sequence estimator."""
+        V_g, f_grid), the causal controller starts its sequence estimator
+        (synchronised to the grid before the start)."""
         n = self.cfg.mpc.horizon
         self._future = disturbance(dataclasses.replace(profile, steps=profile.steps + n), plant.drive) \
             if self.oracle else None
-        self._estimator = SequenceEstimator(self.cfg)
+        self._estimator = synchronised(self.cfg, profile, plant.drive)
         self._x = self._lam_x = self._lam_g = None
         self._success = np.zeros(profile.steps, dtype=bool)
         self._iterations = np.zeros(profile.steps, dtype=int)

@@ -34,6 +34,7 @@ __all__ = [
     "TrainParams",
     "OcpParams",
     "MpcParams",
+    "PredictorParams",
     "ProtectionParams",
     "Config",
     "load_config",
@@ -422,6 +423,39 @@ class MpcParams(_Section):
 
 
 @dataclass(frozen=True)
+class PredictorParams(_Section):
+    """Causal grid-voltage predictor of the NMPCs (:mod:`ocp.control.grid_predictor`)."""
+
+    _section = "predictor"
+    harmonics: str = _f("5,7", "str", "orders of the grid-voltage harmonics predicted besides the fundamental, "
+                        "comma-separated (each as a forwards and a backwards sequence; '': the fundamental only)")
+    event_tol: float = _f(1e-2, "pos", "an event (onset, clearance): a measured grid voltage off the one-step "
+                          "prediction of a half-period fit by more than this, per unit of the nominal phase "
+                          "amplitude (above what a healthy grid's frequency drift leaves in one step)")
+    event_tol_refit: float = _f(5e-2, "pos", "the same within a half period of an event, while the harmonics "
+                                "carried from before it may be off (a fault scales them)")
+    min_fit: int = _f(2, "posint", "fewest samples since an event for a least-squares fit (below: the held vector)")
+
+    def harmonic_orders(self) -> tuple[int, ...]:
+        """The orders of :attr:`harmonics`, as integers."""
+        return tuple(int(k) for k in self.harmonics.split(",") if k.strip())
+
+    def _check(self) -> None:
+        try:
+            orders = self.harmonic_orders()
+        except ValueError:
+            raise ConfigError(f"predictor.harmonics = {self.harmonics!r} is invalid: must be comma-separated "
+                              "integers (harmonic orders), e.g. '5,7'") from None
+        bad = [k for k in orders if k < 2 or orders.count(k) > 1]
+        if bad:
+            raise ConfigError(f"predictor.harmonics = {self.harmonics!r} is invalid: orders must be distinct "
+                              f"integers >= 2 (got {bad[0]})")
+        if self.min_fit < 2:
+            raise ConfigError(f"predictor.min_fit = {self.min_fit} is invalid: a fit of two sequences needs >= 2 "
+                              "samples")
+
+
+@dataclass(frozen=True)
 class ProtectionParams(_Section):
     """The protection a drive enforces: a state past one of these limits trips the converter.
 
@@ -479,6 +513,9 @@ class RtiParams(_Section):
     trust_du: float = _f(0.5, "pos", "trust region of the iteration: bound on each component of the QP's step du "
                          "(the change of u from the shifted plan); it keeps the one Gauss-Newton step of a stale "
                          "linearisation, as at a fault's clearance, from jumping to the u_max box")
+    refresh: bool = _f(True, "bool", "re-prepare the QP in the feedback phase of the steps after a grid event "
+                       "(the causal estimate changed kind: ocp.control.grid_predictor), with the new prediction at "
+                       "the same linearisation point: the QP prepared at the step before predicted the old grid")
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")
 
     def _check(self) -> None:
@@ -501,6 +538,7 @@ _SECTIONS: dict[str, type] = {
     "ocp": OcpParams,
     "mpc": MpcParams,
     "rti": RtiParams,
+    "predictor": PredictorParams,
     "protection": ProtectionParams,
 }
 
@@ -519,6 +557,7 @@ class Config:
     ocp: OcpParams = field(default_factory=OcpParams)
     mpc: MpcParams = field(default_factory=MpcParams)
     rti: RtiParams = field(default_factory=RtiParams)
+    predictor: PredictorParams = field(default_factory=PredictorParams)
     protection: ProtectionParams = field(default_factory=ProtectionParams)
 
     def __post_init__(self) -> None:

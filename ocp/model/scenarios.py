@@ -18,6 +18,7 @@ steps) and any load in ``[scenarios.robust_load_min, robust_load_max]``.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -25,7 +26,7 @@ import numpy as np
 
 from .params import ENVELOPE, Config, ConfigError, DriveParams
 
-__all__ = ["Fault", "LoadStep", "Profile", "clarke", "grid_voltage", "disturbance", "test_profile",
+__all__ = ["Fault", "LoadStep", "Profile", "clarke", "grid_voltage", "grid_history", "disturbance", "test_profile",
            "fault_set", "balanced", "phase_drop", "FAULT_KINDS", "FAULT_SETS", "SINGLE_PHASE", "parse_profile"]
 
 #: phases scaled by (1 - depth) for each fault kind
@@ -127,10 +128,11 @@ class Profile:
         return mask
 
 
-def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False) -> np.ndarray:
+def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False, first: int = 0) -> np.ndarray:
     """(T, 2) grid voltage alpha-beta, V, at ``p.V_g`` and ``p.f_grid``; ``nominal=True`` ignores the faults and
-    the harmonics (the grid the model expects)."""
-    t = np.arange(profile.steps) * p.h
+    the harmonics (the grid the model expects). ``first``: the step of the first row (a negative one gives the
+    grid before the profile starts, where no fault acts)."""
+    t = (np.arange(profile.steps) + first) * p.h
     theta = p.w_grid * t
     amp = math.sqrt(2.0 / 3.0) * p.V_g
     scale = np.ones((profile.steps, 3))
@@ -139,10 +141,17 @@ def grid_voltage(profile: Profile, p: DriveParams, nominal: bool = False) -> np.
     if not nominal:
         for f in profile.faults:
             for ph in FAULT_KINDS[f.kind]:
-                scale[f.start:f.end, ph] *= 1.0 - f.depth
+                scale[max(f.start - first, 0):max(f.end - first, 0), ph] *= 1.0 - f.depth
         for order, a in profile.harmonics:
             wave = wave + a * np.cos(order * (theta[:, None] + shifts))
     return clarke(amp * wave * scale)
+
+
+def grid_history(profile: Profile, p: DriveParams, n: int) -> np.ndarray:
+    """(n, 3) ``[tau_l, v_a, v_b]`` of the ``n`` steps before the profile starts (what a drive measures while it
+    synchronises to the grid before it enables its controller): the profile's grid without faults, its load."""
+    before = dataclasses.replace(profile, steps=n, faults=(), loads=())
+    return np.column_stack([load_torque(before, p), grid_voltage(before, p, first=-n)])
 
 
 def load_torque(profile: Profile, p: DriveParams) -> np.ndarray:

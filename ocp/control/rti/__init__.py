@@ -86,10 +86,10 @@ Gauss-Newton iteration per step on deep, unbalanced faults); with ``rti.trust_re
 in the last entry of ``mem``). ``solver_success`` records each
 step (False: fallback).
 
-Prediction of the disturbance: **causal** (``mpc-rti``) is given the positive- and
-negative-sequence estimate of :mod:`ocp.control.grid_predictor` (from the grid voltage measured up to
-``t``; the load torque held) and rotates each sequence its own way over the horizon inside the
-step; **oracle** (``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
+Prediction of the disturbance: **causal** (``mpc-rti``) is given the sequence estimate of
+:mod:`ocp.control.grid_predictor` (the fundamental's positive and negative sequence and those of the
+harmonics of ``predictor.harmonics``, from the grid voltage measured up to ``t``; the load torque held)
+and rotates each sequence by its order over the horizon inside the step; **oracle** (``mpc-rti-oracle``) is given the true ``d_{t..t+N}``.
 
 The controller (:class:`~ocp.control.rti.controller.Rti`, an :class:`ocp.control.protocol.SplitController`) is three CasADi MX
 ``Function`` s of one graph: ``rti_feedback(eta[10], d_in, mem) -> (u[2], sol, ok)`` (the QP with the new

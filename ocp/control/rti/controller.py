@@ -8,7 +8,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp.control.grid_predictor import SequenceEstimator
+from ocp.control.grid_predictor import synchronised
 from ocp.control.protocol import Program, Trajectory
 from ocp.model.params import Config
 from ocp.model.scenarios import Profile, disturbance
@@ -68,11 +68,13 @@ class Rti:
 
     def reset(self, eta0: np.ndarray, profile: Profile, plant: Config) -> None:
         """A cold start at the first measurement; the oracle reads the future of ``plant``'s disturbance (its
-        grid may be off the model's V_g, f_grid), the causal controller starts its sequence estimator."""
+        grid may be off the model's V_g, f_grid), the causal controller starts its sequence estimator
+        (synchronised to the grid before the start)."""
         n = self.fns.horizon
         self._future = disturbance(dataclasses.replace(profile, steps=profile.steps + n + 1), plant.drive) \
             if self.fns.oracle else None
-        self._estimator = SequenceEstimator(self.cfg)
+        self._estimator = synchronised(self.cfg, profile, plant.drive)
+        self._refit = self.cfg.predictor.min_fit  # the steps after an event whose estimate is a new kind
         self._ok = np.zeros(profile.steps, dtype=bool)
         self._d_ins: list[np.ndarray] = []  # the C program's input besides the measured state
         self._mem = self._mem0 = self._sol = None
@@ -81,7 +83,8 @@ class Rti:
     def feedback(self, eta: np.ndarray, d: np.ndarray) -> np.ndarray:
         """``u`` (2,) from the measurement and the QP prepared at the last step (0 on a fallback)."""
         t = self._t
-        d_in = self.fns.d_in(self._future, self._estimator.update(d), t)
+        seq = self._estimator.update(d)
+        d_in = self.fns.d_in(self._future, seq, t, fresh=t > 0 and self._estimator.since_event <= self._refit)
         if self._mem is None:
             self._mem = self._mem0 = np.asarray(self.fns.init(eta, d_in)).ravel()
         self._eta, self._d_in = np.array(eta, dtype=float), d_in

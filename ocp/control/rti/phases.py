@@ -9,7 +9,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocp.control.grid_predictor import NS as N_SEQ
+from ocp.control.grid_predictor import n_sequences
 from ocp.model.closed_loop import I_A, I_B
 from ocp.model.params import Config
 from ocp.model.per_unit import state_scale
@@ -32,8 +32,10 @@ class RtiFunctions:
     feedback : ``rti_feedback(eta[10], d_in, mem) -> (u[2], sol, ok[3])``: the feedback phase; ``sol`` is what
         the preparation needs of it (the new guess, whether it is accepted, whether the fallback holds), ``ok =
         [QP accepted, its largest constraint violation, its largest multiplier]``; ``d_in`` is the measured
-        sequence estimate ``[tau_l, v+ (2), v- (2)]`` of :mod:`ocp.control.grid_predictor` (5) (causal) or
-        ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) then that estimate (oracle)
+        sequence estimate ``[tau_l, v_+1 (2), v_-1 (2), ...]`` of :mod:`ocp.control.grid_predictor`
+        (:func:`~ocp.control.grid_predictor.n_sequences`) (causal) or
+        ``[d_t; ...; d_{t+N}]`` (3 (N+1), step-major) then that estimate (oracle), then a flag: 1 where the
+        estimate changed kind (an event), and the feedback re-prepares its QP with it
     prepare : ``rti_prepare(eta[10], d_in, sol) -> mem_next``: shift (or cold start), then the next QP's data
     step : ``rti_step(eta, d_in, mem) -> (u, mem_next, ok)``: the two in one, for the C timing program
     init : ``rti_init(eta[10], d_in) -> mem``: the cold start (base-controller rollout)
@@ -53,10 +55,11 @@ class RtiFunctions:
     compiled: dict[str, Any]
     libs: tuple[str, ...]
 
-    def d_in(self, future: np.ndarray | None, seq: np.ndarray, t: int) -> np.ndarray:
-        """The ``d_in`` of step ``t``: the sequence estimate ``seq`` (5,), for the oracle after the true
-        ``future[t..t+N]`` (``future`` (T + N + 1, 3))."""
-        return np.concatenate([future[t:t + self.horizon + 1].ravel(), seq]) if self.oracle else seq
+    def d_in(self, future: np.ndarray | None, seq: np.ndarray, t: int, fresh: bool = False) -> np.ndarray:
+        """The ``d_in`` of step ``t``: the sequence estimate ``seq``, for the oracle after the true
+        ``future[t..t+N]`` (``future`` (T + N + 1, 3)), then ``fresh`` (the causal estimate changed kind)."""
+        head = [future[t:t + self.horizon + 1].ravel()] if self.oracle else []
+        return np.concatenate([*head, seq, [float(fresh and not self.oracle)]])
 
 
 @lru_cache(maxsize=8)
@@ -73,8 +76,10 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     lay = Layout(n, block_lengths(n, cfg.rti.moves))
     sc = ca.DM(state_scale(cfg))
     eta = ca.MX.sym("eta", NX)
-    d_in = ca.MX.sym("d_in", 3 * (n + 1) + N_SEQ if oracle else N_SEQ)
-    seq = d_in[-N_SEQ:]  # the sequence estimate: the causal prediction, and the terminal cost's frame
+    ns = n_sequences(cfg)
+    d_in = ca.MX.sym("d_in", 3 * (n + 1) * oracle + ns + 1)
+    seq = d_in[-ns - 1:-1]  # the sequence estimate: the causal prediction, and the terminal cost's frame
+    fresh = d_in[-1] > 0.5  # the estimate changed kind (an event): re-prepare the QP before the feedback
     size = Sparse(cfg, n).size if cfg.rti.qp_solver in SPARSE else lay.size
     mem = ca.MX.sym("mem", size + 1)  # the prepared QP, then 1 while the fallback holds
     D = ca.reshape(d_in[:3 * (n + 1)], 3, n + 1) if oracle else predicted(cfg, seq, n + 1)
@@ -88,9 +93,17 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
             zs.append(nxt(zs[-1], ca.DM.zeros(NU), D[:, k]))
         return ca.horzcat(*zs), ca.MX(NU, n)
 
-    # feedback
+    # feedback; after an event the QP prepared at the last step predicted the grid before it: the same
+    # linearisation point (the shifted plan) with the new prediction
     form = Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else Condensed(cfg, lay)
-    Zb, Ub, du, dz, viol = form.feedback(mem[:size], z0)
+    qp_now = mem[:size]
+    if cfg.rti.refresh:
+        _, u_lin = form.guess(qp_now)
+        zs = [z0]  # the plan's u from the measured state on the new prediction
+        for k in range(n):
+            zs.append(nxt(zs[-1], u_lin[:, k], D[:, k]))
+        qp_now = ca.if_else(fresh, form.prepare(ca.horzcat(*zs), u_lin, D[:, :n], frame(cfg, seq, n)), qp_now, True)
+    Zb, Ub, du, dz, viol = form.feedback(qp_now, z0)
     i_meas = norm2(CASADI, eta[I_A], eta[I_B]) / cfg.drive.i_max
     # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
     trusted = i_meas <= ca.if_else(mem[size] > 0.5, cfg.rti.trust_release, cfg.rti.trust_i)

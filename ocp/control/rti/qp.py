@@ -14,7 +14,7 @@ import numpy as np
 from ocp.control.grid_predictor import predicted_step
 from ocp.model.backends import CASADI
 from ocp.model.closed_loop import I_A, I_B, K_MRAW, step
-from ocp.model.frames import rotation
+from ocp.model.frames import rotate, rotation
 from ocp.model.params import Config
 from ocp.model.per_unit import state_scale
 from ocp.model.pi_cascade import norm2
@@ -69,7 +69,7 @@ def _current(cfg: Config) -> ca.Function:
 
 
 def predicted(cfg: Config, s: ca.MX, n: int) -> ca.MX:
-    """(3, n) causal prediction on steps ``t .. t+n-1`` from the sequence estimate ``s`` (5) of
+    """(3, n) causal prediction on steps ``t .. t+n-1`` from the sequence estimate ``s`` of
     :mod:`ocp.control.grid_predictor` (its one formula, :func:`~ocp.control.grid_predictor.predicted_step`)."""
     return ca.horzcat(*[ca.vertcat(*predicted_step(s, k, cfg)) for k in range(n)])
 
@@ -200,10 +200,10 @@ def _terminal_rows(cfg: Config, frame: ca.MX) -> tuple[ca.MX, ca.MX]:
 
 
 def frame(cfg: Config, s: ca.MX, k: int) -> ca.MX:
-    """``[cos, sin, tau_l]`` of the positive sequence of the estimate ``s`` (5) ``k`` steps later."""
-    tau, a, b = predicted_step(ca.vertcat(s[:3], 0.0, 0.0), k, cfg)
+    """``[cos, sin, tau_l]`` of the fundamental's positive sequence of the estimate ``s`` ``k`` steps later."""
+    a, b = rotate(s[1], s[2], cfg.drive.w_grid * cfg.drive.h * k)
     norm = ca.fmax(ca.sqrt(a * a + b * b), 1.0)
-    return ca.vertcat(a / norm, b / norm, tau)
+    return ca.vertcat(a / norm, b / norm, s[0])
 
 
 def _slacks(cfg: Config) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -333,6 +333,11 @@ class Condensed:
     def prepare(self, Z: ca.MX, U: ca.MX, D: ca.MX, frame: ca.MX) -> ca.MX:
         return self.lay.join(_prepare(self.cfg, self.lay, Z, U, D, frame))
 
+    def guess(self, mem: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """The linearisation point ``(Z (10, N+1), U (2, N))`` that ``mem`` was prepared at."""
+        q = self.lay.split(mem)
+        return q["Z"], q["U"]
+
     def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
         """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``."""
         n, q = self.lay.n, self.lay.split(mem)
@@ -429,10 +434,14 @@ class Sparse:
         H, g, A, lba, uba = self._qp(Z, U, D)
         return ca.vertcat(ca.vec(Z), ca.vec(U), H.nz[:], g, A.nz[:], lba, uba)
 
-    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
-        n = self.n
+    def guess(self, mem: ca.MX) -> tuple[ca.MX, ca.MX]:
+        """The linearisation point ``(Z (10, N+1), U (2, N))`` that ``mem`` was prepared at."""
         q = self._split(mem)
-        Z, U = ca.reshape(q["Z"], NX, n + 1), ca.reshape(q["U"], NU, n)
+        return ca.reshape(q["Z"], NX, self.n + 1), ca.reshape(q["U"], NU, self.n)
+
+    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        n, q = self.n, self._split(mem)
+        Z, U = self.guess(mem)
         dz0 = z0 - Z[:, 0]
         big, s_lo = ca.DM.ones(NX) * _BIG, ca.DM(_slacks(self.cfg)[2])
         lbx, ubx = [dz0], [dz0]
