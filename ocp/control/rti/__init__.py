@@ -53,6 +53,16 @@ prediction; when a fault clears, that prediction is wrong and the unbounded step
 v_dc left the band. With the step bounded the plan moves to the new grid over a few steps
 (``docs/performance.md``, "The causal NMPC's prediction and robustness", has the suite's figures).
 
+Refresh at a grid event (``rti.refresh``): the QP that the feedback solves was prepared one step
+earlier on the prediction of that step, so at an onset or a clearance it predicts the grid before the
+event. On the steps whose sequence estimate is of a new kind (the held vector at the event, the first
+fit after it: ``d_in``'s last entry, set by the controller from the estimator) the feedback phase
+prepares its QP again: the plan's ``u`` rolled out from the measured state on the new prediction (a
+single-shooting guess, no defects), linearised and condensed there; a short-circuited branch, so the
+other steps pay nothing and these pay one preparation more (test_first, C program: worst step 587 us
+against a median of 153 us). On ``two_phase_0.90`` it lifts the causal v_dc min at the clearance from
+4 675 V to 4 833 V at a lower current peak (``docs/performance.md``).
+
 Condensing: the state deviations are eliminated,
 ``dz_k = Gamma_k du + Phi_k dz_0 + c_k`` (``c_k`` carries the shooting
 defects), by one recursion step in SX mapped over the horizon (one loop in generated C, the sparsity
