@@ -43,7 +43,6 @@ expressions (the RTI step takes ``s`` as its causal input).
 
 from __future__ import annotations
 
-from collections import deque
 from typing import Any
 
 import numpy as np
@@ -108,6 +107,15 @@ def _delay_rows(orders: tuple[int, ...], delays: np.ndarray, theta: float) -> np
     return out
 
 
+def _block_rotation(orders: tuple[int, ...], theta: float) -> np.ndarray:
+    """(2 n, 2 n) block-diagonal ``R(o theta)`` for each order ``o`` of ``orders`` (n,)."""
+    out = np.zeros((2 * len(orders), 2 * len(orders)))
+    for i, o in enumerate(orders):
+        c, s_ = np.cos(o * theta), np.sin(o * theta)
+        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = [[c, -s_], [s_, c]]
+    return out
+
+
 class SequenceEstimator:
     """The causal estimate of the grid voltage's sequences, one measurement at a time.
 
@@ -145,11 +153,12 @@ class SequenceEstimator:
         self._fit = {m: np.linalg.pinv(_delay_rows((1, -1), np.arange(m), self.theta))
                      for m in range(self.min_fit, self.window)}
         self._harm_rows = {m: _delay_rows(harm, np.arange(m), self.theta) for m in range(1, self.window)}
-        ang = np.array(harm, dtype=float) * self.theta
-        self._harm_step = [np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]) for a in ang]
+        self._harm_step = _block_rotation(harm, self.theta)  # the carried harmonics one step on
         self._harm = np.zeros(2 * len(harm))  # the harmonics' sequences at the newest sample
         self._tested = not harm  # event tests wait for the first half-period fit where harmonics are modelled
-        self._buf: deque[np.ndarray] = deque(maxlen=self.window)  # newest first
+        # the one-step prediction of an estimate as a matrix (the event test runs every step)
+        self._one = np.column_stack([np.array(predicted_step(e, 1, cfg)[1:]) for e in np.eye(n_sequences(cfg))])
+        self._buf = np.zeros((self.window, 2))  # the newest samples, newest first
         self._last = np.zeros(n_sequences(cfg))
         self.since_event = 0
 
@@ -157,17 +166,16 @@ class SequenceEstimator:
         """The estimate ``[tau_l, v_+1, v_-1, ...]`` (:func:`n_sequences`,) after the measurement ``d_t`` (3,)."""
         d_t = np.asarray(d_t, dtype=float)
         v = d_t[1:3]
-        for i, rot in enumerate(self._harm_step):  # the carried harmonics one step on
-            self._harm[2 * i:2 * i + 2] = rot @ self._harm[2 * i:2 * i + 2]
+        self._harm = self._harm_step @ self._harm
         if self._tested and self.since_event >= self.min_fit:  # the last estimate was a fit: does v follow it?
-            _, pa, pb = predicted_step(self._last, 1, self.cfg)
-            if np.hypot(v[0] - pa, v[1] - pb) > (self.tol if self.since_event >= self.window else self.tol_refit):
-                self._buf.clear()
+            tol = self.tol if self.since_event >= self.window else self.tol_refit
+            if np.linalg.norm(v - self._one @ self._last) > tol:
                 self.since_event = 0
-        self._buf.appendleft(v)
+        self._buf[1:] = self._buf[:-1]
+        self._buf[0] = v
         self.since_event += 1
         m = min(self.since_event, self.window)
-        samples = np.concatenate(list(self._buf)[:m])
+        samples = self._buf[:m].ravel()
         if m == self.window:
             seq = self._joint @ samples
             self._harm = seq[4:-2].copy()
@@ -219,8 +227,9 @@ def prediction_errors(d: np.ndarray, n: int, cfg: Config) -> dict[str, np.ndarra
     true = np.lib.stride_tricks.sliding_window_view(d[:, 1:3], n, axis=0)  # (starts, 2, n)
     k = np.arange(n)[None, :]
     out = {}
-    for name, est in (("held", np.array([held_sequences(row, cfg) for row in d])),
-                      ("sequences", sequence_estimates(d, cfg))):
+    held = np.zeros((d.shape[0], n_sequences(cfg)))
+    held[:, :3] = d
+    for name, est in (("held", held), ("sequences", sequence_estimates(d, cfg))):
         e = est[:starts, :, None]
         _, a, b = predicted_step([e[:, i] for i in range(est.shape[1])], k, cfg)
         out[name] = np.sqrt(np.mean((a - true[:, 0]) ** 2 + (b - true[:, 1]) ** 2, axis=1))
