@@ -419,8 +419,9 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "drift of the positive sequence: what `mpc` and `mpc-rti` predict with), on the plant's grid. Per "
            "scenario the mean over the steps whose horizon touches a fault (including the steps before an onset "
            "or a clearance that no causal prediction can know; a scenario without a fault: every step from a "
-           "half period on, the grid off its nominal voltage or frequency or distorted), then the mean and the worst scenario of the family; 'inside the fault': the steps from a quarter "
-           "period after an onset to a horizon before the clearance.\n", _prediction_table(records, cfg), "",
+           "half period on, the grid off its nominal voltage or frequency or distorted), then the mean and the "
+           "worst scenario of the family; 'inside the fault': the steps from a quarter period after an onset to "
+           "a horizon before the clearance.\n", _prediction_table(records, cfg), "",
            "## Spectrum of i_g during the first fault of the test profile\n",
            "Amplitudes over the whole grid periods of the fault; THD over the harmonics of 50 Hz below "
            "2 kHz.\n", _spectrum_table(records, "test"), "",

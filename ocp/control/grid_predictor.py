@@ -33,7 +33,8 @@ amplitude; the fit's drift term takes most of it) and below any fault worth a ne
 carried over it are off when the fault scaled them (a phase-C loss with 3 % of 5th and 2 % of 7th
 harmonic: 1.0-1.5 % per step), and a tighter test would restart the fit every few steps and never reach
 the half-period fit that resolves them. It is tested once a fit exists, and on a grid with modelled
-harmonics only after the first half-period fit (before it the unmodelled harmonics would trigger it). The held vector of :func:`held_sequences` is the prediction of a controller that knows no unbalance.
+harmonics only after the first half-period fit (before it the unmodelled harmonics would trigger it).
+The held vector of :func:`held_sequences` is the prediction of a controller that knows no unbalance.
 
 A prediction is a vector ``s = [tau_l, v_+1 (2), v_-1 (2), v_+n1 (2), v_-n1 (2), ...]`` (N m, then V) of
 :func:`n_sequences` entries, the load torque held; :func:`predict` extrapolates it (numpy, (n, 3)

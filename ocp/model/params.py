@@ -514,8 +514,9 @@ class RtiParams(_Section):
                          "(the change of u from the shifted plan); it keeps the one Gauss-Newton step of a stale "
                          "linearisation, as at a fault's clearance, from jumping to the u_max box")
     refresh: bool = _f(True, "bool", "re-prepare the QP in the feedback phase of the steps after a grid event "
-                       "(the causal estimate changed kind: ocp.control.grid_predictor), with the new prediction at "
-                       "the same linearisation point: the QP prepared at the step before predicted the old grid")
+                       "(the causal estimate changed kind: ocp.control.grid_predictor), around the plan's u rolled "
+                       "out from the measured state on the new prediction: the QP prepared at the step before "
+                       "predicted the old grid")
     codegen: bool = _f(True, "bool", "use generated C (gcc -O3) when a C compiler is present")
 
     def _check(self) -> None:

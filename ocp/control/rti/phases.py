@@ -93,13 +93,13 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
             zs.append(nxt(zs[-1], ca.DM.zeros(NU), D[:, k]))
         return ca.horzcat(*zs), ca.MX(NU, n)
 
-    # feedback; after an event the QP prepared at the last step predicted the grid before it: the same
-    # linearisation point (the shifted plan) with the new prediction
+    # feedback; after an event the QP prepared at the last step predicted the grid before it: prepare it again
+    # around the plan's u rolled out from the measured state on the new prediction
     form = Sparse(cfg, n) if cfg.rti.qp_solver in SPARSE else Condensed(cfg, lay)
     qp_now = mem[:size]
     if cfg.rti.refresh:
         _, u_lin = form.guess(qp_now)
-        zs = [z0]  # the plan's u from the measured state on the new prediction
+        zs = [z0]
         for k in range(n):
             zs.append(nxt(zs[-1], u_lin[:, k], D[:, k]))
         qp_now = ca.if_else(fresh, form.prepare(ca.horzcat(*zs), u_lin, D[:, :n], frame(cfg, seq, n)), qp_now, True)
