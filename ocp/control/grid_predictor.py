@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from ocp.model.frames import rotate
+from ocp.model.frames import rotate, rotation
 from ocp.model.params import Config, ConfigError, DriveParams
 from ocp.model.scenarios import Profile, grid_history
 
@@ -90,30 +90,27 @@ def predict(s: np.ndarray, n: int, cfg: Config) -> np.ndarray:
     return np.column_stack([np.full(n, tau), a, b])
 
 
-def held_sequences(d_t: np.ndarray, cfg: Config) -> np.ndarray:
-    """The held-vector estimate of the measurement ``d_t = [tau_l, v_a, v_b]``: ``v+ = v``, every other sequence 0."""
-    s = np.zeros(n_sequences(cfg))
-    s[:3] = d_t
+def held_sequences(d: np.ndarray, cfg: Config) -> np.ndarray:
+    """The held-vector estimate (..., :func:`n_sequences`) of measurements ``d = [tau_l, v_a, v_b]`` (..., 3):
+    ``v+ = v``, every other sequence 0."""
+    d = np.asarray(d, dtype=float)
+    s = np.zeros(d.shape[:-1] + (n_sequences(cfg),))
+    s[..., :3] = d
     return s
 
 
 def _delay_rows(orders: tuple[int, ...], delays: np.ndarray, theta: float) -> np.ndarray:
     """(2 m, 2 len(orders)) the map from the sequences at step ``t`` to the samples ``v(t - j)``, ``j`` in
     ``delays`` (m,)."""
-    out = np.zeros((2 * delays.size, 2 * len(orders)))
-    for r, j in enumerate(delays):
-        for c, o in enumerate(orders):
-            ang = -o * theta * j
-            out[2 * r:2 * r + 2, 2 * c:2 * c + 2] = [[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]]
-    return out
+    return np.block([[rotation(-o * theta * j) for o in orders] for j in delays]) if orders else \
+        np.zeros((2 * delays.size, 0))
 
 
 def _block_rotation(orders: tuple[int, ...], theta: float) -> np.ndarray:
     """(2 n, 2 n) block-diagonal ``R(o theta)`` for each order ``o`` of ``orders`` (n,)."""
     out = np.zeros((2 * len(orders), 2 * len(orders)))
     for i, o in enumerate(orders):
-        c, s_ = np.cos(o * theta), np.sin(o * theta)
-        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = [[c, -s_], [s_, c]]
+        out[2 * i:2 * i + 2, 2 * i:2 * i + 2] = rotation(o * theta)
     return out
 
 
@@ -228,9 +225,7 @@ def prediction_errors(d: np.ndarray, n: int, cfg: Config) -> dict[str, np.ndarra
     true = np.lib.stride_tricks.sliding_window_view(d[:, 1:3], n, axis=0)  # (starts, 2, n)
     k = np.arange(n)[None, :]
     out = {}
-    held = np.zeros((d.shape[0], n_sequences(cfg)))
-    held[:, :3] = d
-    for name, est in (("held", held), ("sequences", sequence_estimates(d, cfg))):
+    for name, est in (("held", held_sequences(d, cfg)), ("sequences", sequence_estimates(d, cfg))):
         e = est[:starts, :, None]
         _, a, b = predicted_step([e[:, i] for i in range(est.shape[1])], k, cfg)
         out[name] = np.sqrt(np.mean((a - true[:, 0]) ** 2 + (b - true[:, 1]) ** 2, axis=1))

@@ -86,12 +86,16 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     nxt = next_state(cfg)
     z0 = eta / sc
 
+    def rollout(z_start: ca.MX, U: Any) -> ca.MX:
+        """The states from ``z_start`` under the moves ``U`` (2, m) and ``D[:, 0..m-1]``: (m + 1) states."""
+        zs = [z_start]
+        for k in range(U.shape[1]):
+            zs.append(nxt(zs[-1], U[:, k], D[:, k]))
+        return ca.horzcat(*zs)
+
     def cold(z_start: ca.MX) -> tuple[ca.MX, ca.MX]:
         """Base-controller rollout over D[:, 0..N]: (N + 2) states."""
-        zs = [z_start]
-        for k in range(n + 1):
-            zs.append(nxt(zs[-1], ca.DM.zeros(NU), D[:, k]))
-        return ca.horzcat(*zs), ca.MX(NU, n)
+        return rollout(z_start, ca.DM.zeros(NU, n + 1)), ca.MX(NU, n)
 
     # feedback; after an event the QP prepared at the last step predicted the grid before it: prepare it again
     # around the plan's u rolled out from the measured state on the new prediction
@@ -99,10 +103,7 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     qp_now = mem[:size]
     if cfg.rti.refresh:
         _, u_lin = form.guess(qp_now)
-        zs = [z0]
-        for k in range(n):
-            zs.append(nxt(zs[-1], u_lin[:, k], D[:, k]))
-        qp_now = ca.if_else(fresh, form.prepare(ca.horzcat(*zs), u_lin, D[:, :n], frame(cfg, seq, n)), qp_now, True)
+        qp_now = ca.if_else(fresh, form.prepare(rollout(z0, u_lin), u_lin, D[:, :n], frame(cfg, seq, n)), qp_now, True)
     Zb, Ub, du, dz, viol = form.feedback(qp_now, z0)
     i_meas = norm2(CASADI, eta[I_A], eta[I_B]) / cfg.drive.i_max
     # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
