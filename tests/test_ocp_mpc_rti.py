@@ -222,28 +222,42 @@ def test_first_fault_of_the_test_profile(cfg, eta0):
     assert (~tr["solver_success"]).sum() <= 0.01 * tr["u"].shape[0]
 
 
-@needs_cc
-def test_the_trust_region_and_the_refresh_carry_a_two_phase_sag_through_its_clearance(cfg):
-    """Two phases at 10 % for 300 ms, causal. With the shipped settings: no fallback, |i_g| at most 1.05 i_max,
-    v_dc above 4 800 V (the base's minimum is 4 152 V). Without the trust region (``rti.trust_du = 1e3``) the one
-    Gauss-Newton step of a linearisation made for the faulted grid leaves the region where it holds and the
-    current trips the fallback; without ``rti.refresh`` the QP prepared at the step before the clearance still
-    predicts the faulted grid, the current collapses for three steps while the plan catches up and v_dc falls
-    below 4 700 V."""
+def _clearance_runs(cfg, family_name: str, scenario: str, changes: dict[str, dict[str, Any]]) -> dict[str, tuple]:
+    """``{name: (fallback steps, metrics)}`` of the causal RTI on one scenario under each change of ``cfg.rti``."""
     from compare.run.scenarios import family
     from ocp.model.steady_state import initial_state
 
-    sc = [s for s in family(cfg, "two_phase") if s.name == "two_phase_0.90"][0]
+    sc = [s for s in family(cfg, family_name) if s.name == scenario][0]
     eta0 = initial_state(cfg, sc.profile)
     runs = {}
-    for name, change in (("shipped", {}), ("no trust region", {"trust_du": 1e3}), ("no refresh", {"refresh": False})):
-        c = cfg.replace(rti=dataclasses.replace(cfg.rti, **change))
-        tr = mpc_rti_rollout(c, sc.profile, eta0, oracle=False)
+    for name, change in changes.items():
+        tr = mpc_rti_rollout(cfg.replace(rti=dataclasses.replace(cfg.rti, **change)), sc.profile, eta0, oracle=False)
         runs[name] = (int((~tr["solver_success"]).sum()), trajectory_metrics(tr, cfg))
+    return runs
+
+
+@needs_cc
+def test_the_refresh_carries_a_two_phase_sag_through_its_clearance(cfg):
+    """Two phases at 10 % for 300 ms, causal. With the shipped settings: no fallback, |i_g| at most 1.05 i_max,
+    v_dc above 4 800 V (the base's minimum is 4 152 V). Without ``rti.refresh`` the QP prepared at the step
+    before the clearance still predicts the faulted grid, the current collapses for three steps while the plan
+    catches up and v_dc falls below 4 700 V."""
+    runs = _clearance_runs(cfg, "two_phase", "two_phase_0.90", {"shipped": {}, "no refresh": {"refresh": False}})
     fallbacks, m = runs["shipped"]
     assert fallbacks == 0 and m["i_g_max"] <= 1.05 * cfg.drive.i_max and m["v_dc_min"] >= 4800.0
-    assert runs["no trust region"][0] > 0
     assert runs["no refresh"][1]["v_dc_min"] < 4700.0
+
+
+@needs_cc
+def test_the_trust_region_carries_a_long_two_phase_sag_at_partial_load_through_its_clearance(cfg):
+    """A two-phase sag to 30 % for 1.2 s at 40 % load (``robust_heldout_008``), causal. Shipped: no fallback,
+    |i_g| at most 1.05 i_max. Without the trust region (``rti.trust_du = 1e3``) the one Gauss-Newton step of a
+    linearisation made for the faulted grid leaves the region where it holds and the current trips the
+    fallback."""
+    runs = _clearance_runs(cfg, "robust", "robust_heldout_008", {"shipped": {}, "no trust region": {"trust_du": 1e3}})
+    fallbacks, m = runs["shipped"]
+    assert fallbacks == 0 and m["i_g_max"] <= 1.05 * cfg.drive.i_max
+    assert runs["no trust region"][0] > 0
 
 
 def test_without_a_compiler_the_python_path_runs(cfg, eta0, monkeypatch):
@@ -266,12 +280,48 @@ def test_the_sparse_qp_of_hpipm_gives_the_condensed_solution(cfg, eta0):
     assert np.abs(us[0] - us[1]).max() <= 1e-5 * max(1.0, np.abs(us[0]).max())
 
 
+def test_the_healthy_grid_damping_acts_on_a_healthy_estimate_alone_and_alike_in_both_qps(cfg, eta0):
+    """``rti.levenberg_healthy``: a step on a deep sag (faulted estimate) is the same whatever its value; the
+    next step, on a healthy estimate, moves with it; the condensed QP (daqp) and the uncondensed one (hpipm)
+    add it alike."""
+    sag, healthy = _held(cfg, 0.4 * cfg.drive.V_g), _held(cfg, cfg.drive.V_g)
+    u = {}
+    for solver in ("daqp", "hpipm"):
+        for weight in (cfg.rti.levenberg, 0.1):
+            ctl = rti_functions(cfg.replace(rti=dataclasses.replace(cfg.rti, qp_solver=solver, codegen=False,
+                                                                    levenberg_healthy=weight)), False)
+            u1, mem, _ = ctl.step(eta0, sag, ctl.init(eta0, sag))
+            u2, _, ok = ctl.step(eta0, healthy, mem)
+            assert float(ok[0]) == 1.0
+            u[solver, weight] = np.concatenate([np.asarray(u1).ravel(), np.asarray(u2).ravel()])
+    for solver in ("daqp", "hpipm"):
+        on_sag, on_healthy = np.abs(u[solver, 0.1] - u[solver, cfg.rti.levenberg]).reshape(2, 2).max(axis=1)
+        assert on_sag == 0.0 and on_healthy > 1e-3
+    for weight in (cfg.rti.levenberg, 0.1):
+        assert np.abs(u["daqp", weight] - u["hpipm", weight]).max() <= 1e-5
+
+
+@needs_cc
+def test_the_damping_on_a_healthy_grid_keeps_a_partial_load_clearance_from_ringing(cfg):
+    """Full phase-C loss at 50 % load for 300 ms, causal. After the clearance the one Gauss-Newton step per
+    sample, undamped (``rti.levenberg_healthy = rti.levenberg``), swings u by up to 0.5 a step and the loop
+    rings: |i_g| above 1.1 i_max and v_dc above the band. Damped on the healthy grid (shipped): no fallback,
+    |i_g| at most 1.05 i_max and v_dc below the band's upper edge plus 0.5 %."""
+    runs = _clearance_runs(cfg, "partial_load", "partial_load_0.50_1.00",
+                           {"shipped": {}, "undamped": {"levenberg_healthy": cfg.rti.levenberg}})
+    fallbacks, m = runs["shipped"]
+    assert fallbacks == 0 and m["i_g_max"] <= 1.05 * cfg.drive.i_max
+    assert m["v_dc_max"] <= (1.0 + cfg.drive.band + 0.005) * cfg.drive.v_ref
+    assert runs["undamped"][1]["i_g_max"] > 1.1 * cfg.drive.i_max
+    assert runs["undamped"][1]["v_dc_max"] > (1.0 + cfg.drive.band) * cfg.drive.v_ref
+
+
 @needs_cc
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="known limitation: on partial-load faults the RTI offset u drifts with the "
                    "current-PI integrators (u plus an integrator shift is a near-flat direction of the 10-step "
-                   "objective); after the fault clears u stays near 1 for the rest of the run, holding the wound-up "
-                   "integrators (README, 'Results')")
+                   "objective); after the fault clears v_dc and |i_g| stay bounded, but u stays up to 1.4 for the "
+                   "rest of the run, holding the wound-up integrators (README, 'Results')")
 def test_partial_load_fault_stays_bounded_and_u_settles(cfg):
     """Full phase-C loss at 30 % load (steps 300-1500): v_dc in the band, |i_g| near i_max, u back near 0 after."""
     from compare.run.scenarios import family

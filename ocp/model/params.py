@@ -500,6 +500,9 @@ class RtiParams(_Section):
     u_weight: float = _f(1e-4, "nonneg", "weight of |u|^2 per step (per unit) in the objective")
     levenberg: float = _f(3e-4, "nonneg", "weight of |du|^2 per step: Levenberg-Marquardt term of the "
                           "Gauss-Newton Hessian (the change of u per iteration)")
+    levenberg_healthy: float = _f(1e-2, "nonneg", "weight of |du|^2 per step, instead of levenberg, on the steps whose "
+                                  "sequence estimate shows a healthy grid (positive sequence within "
+                                  "rpb.window_band of V_g, negative sequence below rpb.window_neg)")
     i_limit: float = _f(0.93, "pos", "|i_g| limit of the QP, per unit of i_max (linearised; slack-softened; the margin "
                         "absorbs the error of the linearised norm and of the plan at a fault's clearance)")
     m_limit: float = _f(0.995, "pos", "|m_b + u| limit of the QP, per unit of m_max (linearised)")

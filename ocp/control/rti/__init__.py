@@ -63,6 +63,15 @@ other steps pay nothing and these pay one preparation more (test_first, C progra
 against a median of 153 us). On ``two_phase_0.90`` it lifts the causal v_dc min at the clearance from
 4 675 V to 4 833 V at a lower current peak (``docs/performance.md``).
 
+Damping on a healthy grid (``rti.levenberg_healthy``): where the sequence estimate shows a healthy grid
+(the positive sequence within ``rpb.window_band`` of V_g and the negative one below ``rpb.window_neg``,
+the tolerant window's normal operation) the feedback adds ``levenberg_healthy - levenberg`` to the
+weight of ``|du|^2`` of the prepared QP: a Levenberg-Marquardt term that a fault's onset, where the
+offset must act at once, does not pay. After the clearance of a long fault at partial load the cascade's
+integrators are wound up and the one undamped Gauss-Newton step per sample swung ``u`` by up to the
+trust region every step; the loop rang (``partial_load_0.50_1.00``: 2 548 A, v_dc up to 5 623 V). Damped,
+it stays at 2 039 A and 5 103 V (``docs/performance.md``).
+
 Condensing: the state deviations are eliminated,
 ``dz_k = Gamma_k du + Phi_k dz_0 + c_k`` (``c_k`` carries the shooting
 defects), by one recursion step in SX mapped over the horizon (one loop in generated C, the sparsity

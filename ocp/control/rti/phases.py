@@ -104,7 +104,10 @@ def rti_functions(cfg: Config, oracle: bool, horizon: int | None = None) -> RtiF
     if cfg.rti.refresh:
         _, u_lin = form.guess(qp_now)
         qp_now = ca.if_else(fresh, form.prepare(rollout(z0, u_lin), u_lin, D[:, :n], frame(cfg, seq, n)), qp_now, True)
-    Zb, Ub, du, dz, viol = form.feedback(qp_now, z0)
+    v_pos, v_neg = norm2(CASADI, seq[1], seq[2]) / cfg.drive.V_g, norm2(CASADI, seq[3], seq[4]) / cfg.drive.V_g
+    healthy = ca.logic_and(ca.fabs(v_pos - 1.0) < cfg.rpb.window_band, v_neg < cfg.rpb.window_neg)
+    Zb, Ub, du, dz, viol = form.feedback(qp_now, z0, ca.if_else(healthy, cfg.rti.levenberg_healthy - cfg.rti.levenberg,
+                                                                 0.0))
     i_meas = norm2(CASADI, eta[I_A], eta[I_B]) / cfg.drive.i_max
     # hysteresis: the fallback starts above trust_i and holds until the current is back below trust_release
     trusted = i_meas <= ca.if_else(mem[size] > 0.5, cfg.rti.trust_release, cfg.rti.trust_i)

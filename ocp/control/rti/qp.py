@@ -338,14 +338,17 @@ class Condensed:
         q = self.lay.split(mem)
         return q["Z"], q["U"]
 
-    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
-        """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``."""
+    def feedback(self, mem: ca.MX, z0: ca.MX, w_du: Any) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        """``(Z, U, du (2, N), dz (10, N+1), largest violation)`` of the QP at the measured ``z0``; ``w_du``: a
+        weight of ``|du|^2`` per step added to the prepared QP's (a scalar)."""
         n, q = self.lay.n, self.lay.split(mem)
+        E, ns = ca.DM(self.lay.moves(self.cfg)), NS * self.lay.nb
+        H = q["H"] + ca.diagcat(2 * w_du * ca.mtimes(E.T, E), ca.DM(ns, ns))
         dz0 = z0 - q["Z"][:, 0]
         lb, ub, lbx, ubx = _bounds(self.cfg, self.lay, q["U"])
         shift = q["b0"] + ca.mtimes(q["Ax"], dz0)
         lba, uba = lb - shift, ub - shift
-        sol = _qp_solver(self.cfg, self.lay)(h=q["H"], g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba,
+        sol = _qp_solver(self.cfg, self.lay)(h=H, g=q["g0"] + ca.mtimes(q["Gx"], dz0), a=q["A"], lba=lba,
                                              uba=uba, lbx=lbx, ubx=ubx)
         x = sol["x"]
         ax = ca.mtimes(q["A"], x)
@@ -396,7 +399,8 @@ class Sparse:
         e1[1] = sc1
         q_x = 2 * w.alpha_nom * ca.mtimes(e1.T, e1)
         quad, lin, _ = _slacks(cfg)
-        h_w = ca.diag(ca.DM([2 * (r.u_weight + r.levenberg)] * NU + list(quad)))
+        # structurally diagonal even where a weight is 0: the feedback adds its |du|^2 weight there
+        h_w = ca.DM(ca.Sparsity.diag(self.NW), [2 * (r.u_weight + r.levenberg)] * NU + list(quad))
         blocks, grads, rows, lbs, ubs = [], [], [], [], []
         for k in range(n):
             blocks += [q_x if k else ca.DM(NX, NX), h_w]
@@ -439,9 +443,13 @@ class Sparse:
         q = self._split(mem)
         return ca.reshape(q["Z"], NX, self.n + 1), ca.reshape(q["U"], NU, self.n)
 
-    def feedback(self, mem: ca.MX, z0: ca.MX) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+    def feedback(self, mem: ca.MX, z0: ca.MX, w_du: Any) -> tuple[ca.MX, ca.MX, ca.MX, ca.MX, ca.MX]:
+        """As :meth:`Condensed.feedback`."""
         n, q = self.n, self._split(mem)
         Z, U = self.guess(mem)
+        nw_k = NX + self.NW
+        at_du = [nw_k * k + NX + j for k in range(n) for j in range(NU)]
+        H_du = ca.MX(ca.Sparsity.triplet(self.nw, self.nw, at_du, at_du), ca.repmat(2 * w_du, len(at_du), 1))
         dz0 = z0 - Z[:, 0]
         big, s_lo = ca.DM.ones(NX) * _BIG, ca.DM(_slacks(self.cfg)[2])
         lbx, ubx = [dz0], [dz0]
@@ -450,7 +458,7 @@ class Sparse:
             lbx += [ca.vertcat(du_lo, s_lo), -big]
             ubx += [ca.vertcat(du_hi, ca.DM.ones(NS) * _BIG), big]
         lbx, ubx = ca.vertcat(*lbx), ca.vertcat(*ubx)
-        H, A = ca.MX(self.sp_h, q["H"]), ca.MX(self.sp_a, q["A"])
+        H, A = ca.MX(self.sp_h, q["H"]) + H_du, ca.MX(self.sp_a, q["A"])
         opts = {"N": n, "nx": [NX] * (n + 1), "nu": [self.NW] * n + [0], "ng": [3] * n + [0], "error_on_fail": False,
                 "inf": _BIG, "hpipm": {"iter_max": 50, **{f"res_{k}_max": 1e-10 for k in "gbdm"}}}
         sol = ca.conic("rti_qp", "hpipm", {"h": self.sp_h, "a": self.sp_a}, opts)(
@@ -461,7 +469,6 @@ class Sparse:
         # the largest multiplier is an output of the step: HPIPM in an MX Function crashes when its
         # multipliers are not used
         self.extra = ca.mmax(ca.fabs(ca.vertcat(sol["lam_a"], sol["lam_x"])))
-        nw_k = NX + self.NW
         xs = [x[nw_k * k:nw_k * k + NX] for k in range(n + 1)]
         du = [x[nw_k * k + NX:nw_k * k + NX + NU] for k in range(n)]
         return Z, U, ca.horzcat(*du), ca.horzcat(*xs), viol
