@@ -70,7 +70,7 @@ weight of ``|du|^2`` of the prepared QP: a Levenberg-Marquardt term that a fault
 offset must act at once, does not pay. After the clearance of a long fault at partial load the cascade's
 integrators are wound up and the one undamped Gauss-Newton step per sample swung ``u`` by up to the
 trust region every step; the loop rang (``partial_load_0.50_1.00``: 2 548 A, v_dc up to 5 623 V). Damped,
-it stays at 2 039 A and 5 103 V (``docs/performance.md``).
+it stays at 2 039 A and 5 083 V (``docs/performance.md``).
 
 Condensing: the state deviations are eliminated,
 ``dz_k = Gamma_k du + Phi_k dz_0 + c_k`` (``c_k`` carries the shooting
