@@ -14,6 +14,7 @@ from typing import Any
 from afe.common import add_common, bounded_int, config_from, max_workers, out_dir, print_json, seconds
 from compare.run import controllers as registry
 from compare.report.plan import DEFAULT_COSTLY, build_tasks, choose, notes, parse_options, scenario_rows
+from compare.report import rounding
 from compare.report.document import REPORT_FILES, write_report
 from compare.run.scenarios import FAMILIES
 from compare.run.suite import TRAJ_SCENARIOS, RunFolder, run_key, run_suite
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
             + (f", Dask {args.scheduler}" if args.scheduler else ""),
             "run_key": folder.key, "computed": len(tasks) - resumed, "resumed": resumed,
             "notes": notes(controllers, args.scenarios, args.costly_scenarios) + missing,
-            "scenarios": scenario_rows(cfg, tasks)}
+            "scenarios": scenario_rows(cfg, tasks), "rounding": rounding.load(out / rounding.FILE, folder.key)}
     target.mkdir(parents=True, exist_ok=True)
     paths = write_report(records, trajs, cfg, test_profile(cfg), target, meta)
     if args.json:

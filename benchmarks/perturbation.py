@@ -3,6 +3,8 @@ from that state perturbed by a relative 1e-9.
 
 Run: ``.venv/bin/python benchmarks/perturbation.py [--controllers a,b] [--scenarios SPEC] [--rel 1e-9]
 [--out FILE.json]`` (``SPEC`` as ``afe compare --scenarios``: ``FAMILY`` or ``FAMILY:I-J``, comma-separated).
+With ``--out reports/perturbation.json`` the compare report shows the check in its section "Does a result hang
+on rounding?", as long as the file's run key (written with it) is the report's (``compare.report.rounding``).
 
 Each run is done twice: from the scenario's initial state ``eta0`` (the plant's steady state at the
 profile's load, as the compare suite starts it) and from ``eta0 * (1 + rel * s)`` with ``s`` a seeded
@@ -27,9 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from compare.report import rounding
 from compare.run import controllers as registry
 from compare.run.metrics import scenario_metrics
 from compare.run.scenarios import Scenario, select
+from compare.run.suite import run_key
 from ocp.model.params import Config
 from ocp.model.steady_state import initial_state
 
@@ -75,7 +79,7 @@ def main() -> None:
                                           "that is not costly)")
     ap.add_argument("--scenarios", default=DEFAULT_SCENARIOS, help=f"scenario selection (default {DEFAULT_SCENARIOS})")
     ap.add_argument("--rel", type=float, default=1e-9, help="relative perturbation of the initial state (1e-9)")
-    ap.add_argument("--flag-v", type=float, default=1.0, help="name the scenarios where v_dc min moved more (V)")
+    ap.add_argument("--flag-v", type=float, default=rounding.FLAG_V, help="name the scenarios where v_dc min moved more (V)")
     ap.add_argument("--out", help="write the results as JSON")
     args = ap.parse_args()
     if not (args.rel > 0 and math.isfinite(args.rel)):
@@ -102,21 +106,16 @@ def main() -> None:
           f"{'flips':>6s} {'failed both':>12s}  scenarios with dv_dc min > {args.flag_v:g} V")
     summary = {}
     for n, rows in results.items():
-        ok = [r for r in rows if not r["flip"] and not r["failed"]]
-        s = {"max_d_v_dc_min": max((r["d_v_dc_min"] for r in ok), default=0.0),
-             "max_d_outside_ms": max((r["d_outside_ms"] for r in ok), default=0.0),
-             "max_d_cost_rel": max((r["d_cost_rel"] for r in ok), default=0.0),
-             "flips": [r["scenario"] for r in rows if r["flip"]],
-             "failed_both": [r["scenario"] for r in rows if r["failed"]],
-             "flagged": [(r["scenario"], r["v_dc_min"], r["v_dc_min_perturbed"]) for r in ok
-                         if r["d_v_dc_min"] > args.flag_v]}
-        summary[n] = s
-        flagged = ", ".join(f"{sc} ({a:.1f} -> {b:.1f} V)" for sc, a, b in s["flagged"]) or "-"
+        s = summary[n] = rounding.summary(rows, args.flag_v)
+        flagged = ", ".join(f"{f['scenario']} ({f['v_dc_min']:.1f} -> {f['v_dc_min_perturbed']:.1f} V)"
+                            for f in s["flagged"]) or "-"
         print(f"{n:16s} {s['max_d_v_dc_min']:18.3g} {s['max_d_outside_ms']:19.3g} {s['max_d_cost_rel']:17.3g} "
               f"{len(s['flips']):6d} {len(s['failed_both']):12d}  {flagged}"
               + (f"; flips: {', '.join(s['flips'])}" if s["flips"] else ""))
     if args.out:
-        Path(args.out).write_text(json.dumps({"rel": args.rel, "scenarios": [sc.name for sc in scenarios],
+        # the run key of the suite on these settings and code: the report shows the check only as its own
+        Path(args.out).write_text(json.dumps({"run_key": run_key(cfg), "rel": args.rel,
+                                              "scenarios": [sc.name for sc in scenarios],
                                               "summary": summary, "runs": results}, indent=1, allow_nan=False))
 
 

@@ -26,6 +26,7 @@ from ocp.model.scenarios import Profile, disturbance
 
 from . import claims as claim_table
 from . import never_worse
+from . import rounding
 from compare.run import controllers as registry
 from . import figures
 from .claims import Claim
@@ -411,6 +412,8 @@ def _markdown(records: list[dict[str, Any]], claims: list[Claim], figs: list[tup
            "(0.1 V, 0.1 A, one step, a cost of 1e-9). max abs(i_g) also relative to the base's. v_dc above "
            "the band counts in the time outside it.\n",
            never_worse.table(records), "",
+           "## Does a result hang on rounding?\n",
+           rounding.section(meta["rounding"]) if "rounding" in meta else "Not checked for this report.\n", "",
            "## Causal grid-voltage prediction\n",
            f"RMS error of the predicted grid voltage over a horizon of {cfg.rti.horizon} steps "
            f"(`rti.horizon`), from the scenarios' disturbances alone: the held vector (the measured vector "
