@@ -79,7 +79,8 @@ def main() -> None:
                                           "that is not costly)")
     ap.add_argument("--scenarios", default=DEFAULT_SCENARIOS, help=f"scenario selection (default {DEFAULT_SCENARIOS})")
     ap.add_argument("--rel", type=float, default=1e-9, help="relative perturbation of the initial state (1e-9)")
-    ap.add_argument("--flag-v", type=float, default=rounding.FLAG_V, help="name the scenarios where v_dc min moved more (V)")
+    ap.add_argument("--flag-v", type=float, default=rounding.FLAG_V,
+                    help="name the scenarios where v_dc min moved more (V)")
     ap.add_argument("--out", help="write the results as JSON")
     args = ap.parse_args()
     if not (args.rel > 0 and math.isfinite(args.rel)):

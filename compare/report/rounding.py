@@ -91,7 +91,8 @@ def section(check: dict[str, Any]) -> str:
     """The report's markdown of :func:`load`'s result."""
     status, cmd = check["status"], f"`{check['command']}`"
     if status == "missing":
-        return f"Not run for this report (no `{check['file']}`); the check doubles the runs, so it is a benchmark: {cmd}.\n"
+        return (f"Not run for this report (no `{check['file']}`); the check doubles the runs, so it is a "
+                f"benchmark: {cmd}.\n")
     if status == "unreadable":
         return f"`{check['file']}` is unreadable ({check['reason']}); not shown. Run {cmd}.\n"
     if status == "stale":
