@@ -44,6 +44,8 @@ def test_a_check_is_shown_only_under_its_own_run_key(tmp_path: Path):
     assert unreadable["status"] == "unreadable" and "not shown" in rounding.section(unreadable)
     path.write_text(json.dumps({**_check("abc"), "runs": {"mpc-rti": [{"v_dc_min": 1.0}]}}))
     assert "runs of 'mpc-rti'" in rounding.load(path, "abc")["reason"]
+    path.write_text(json.dumps({**_check("abc"), "runs": {"mpc-rti": [{"scenario": "test", "flip": False}]}}))
+    assert "a finished run of 'mpc-rti' lacks" in rounding.load(path, "abc")["reason"]
     path.write_text(json.dumps(_check("other")))
     stale = rounding.section(rounding.load(path, "abc"))
     assert "`other`" in stale and "`abc`" in stale and "4879.4" not in stale

@@ -52,10 +52,15 @@ def _checked(data: Any) -> dict[str, Any]:
     for key, kind in (("run_key", str), ("rel", (int, float)), ("scenarios", list), ("runs", dict)):
         if not isinstance(data.get(key), kind):
             raise ValueError(f"field {key!r} is missing or not a {getattr(kind, '__name__', 'number')}")
+    figures = ("d_v_dc_min", "d_outside_ms", "d_cost_rel", "v_dc_min", "v_dc_min_perturbed")
     for name, rows in data["runs"].items():
         if not isinstance(rows, list) or not all(isinstance(r, dict) and "scenario" in r and "flip" in r
                                                  for r in rows):
             raise ValueError(f"runs of {name!r} are not a list of per-scenario records")
+        # a run that finished both times carries its figures (summary reads them)
+        if any(not r["flip"] and not r.get("failed", False) and not all(isinstance(r.get(k), (int, float))
+                                                                        for k in figures) for r in rows):
+            raise ValueError(f"a finished run of {name!r} lacks one of {', '.join(figures)}")
     return data
 
 
